@@ -1,0 +1,9 @@
+//! Input side of vpr: images from disk (decoded safely, oriented, size-limited) and the array files
+//! (`.npy`) through which descriptors travel to Python users and back.
+
+pub mod atomic;
+pub mod image_io;
+pub mod npy;
+
+pub use atomic::write_atomic;
+pub use image_io::{load_rgb, ImageError, ImageLimits};

@@ -1,0 +1,160 @@
+//! Minimal NumPy `.npy` (format 1.0/2.0) reading and writing for little-endian f32 / i64 / u32 / u8
+//! arrays in C order: enough for descriptors, coordinates and rankings to cross to Python and back.
+
+use std::io::{self, Read, Write};
+use std::path::Path;
+
+/// Element types that can be stored in an `.npy` file.
+pub trait NpyElem: Copy + Default + 'static {
+    const DESCR: &'static str;
+    fn to_le(self, out: &mut Vec<u8>);
+    fn from_le(b: &[u8]) -> Self;
+    const SIZE: usize;
+}
+
+macro_rules! elem {
+    ($t:ty, $d:expr) => {
+        impl NpyElem for $t {
+            const DESCR: &'static str = $d;
+            const SIZE: usize = std::mem::size_of::<$t>();
+            fn to_le(self, out: &mut Vec<u8>) {
+                out.extend_from_slice(&self.to_le_bytes());
+            }
+            fn from_le(b: &[u8]) -> Self {
+                <$t>::from_le_bytes(b.try_into().unwrap())
+            }
+        }
+    };
+}
+elem!(f32, "<f4");
+elem!(f64, "<f8");
+elem!(i64, "<i8");
+elem!(i32, "<i4");
+elem!(u32, "<u4");
+elem!(u8, "|u1");
+
+/// Serialise `data` with `shape` to `.npy` bytes.
+pub fn to_bytes<T: NpyElem>(shape: &[usize], data: &[T]) -> Vec<u8> {
+    assert_eq!(shape.iter().product::<usize>(), data.len(), "npy shape does not match data length");
+    let shape_str = match shape.len() {
+        1 => format!("({},)", shape[0]),
+        _ => format!("({})", shape.iter().map(|s| s.to_string()).collect::<Vec<_>>().join(", ")),
+    };
+    let mut header = format!("{{'descr': '{}', 'fortran_order': False, 'shape': {}, }}", T::DESCR, shape_str);
+    // Pad so that magic(6)+version(2)+len(2)+header is a multiple of 64, ending in '\n'.
+    let unpadded = 10 + header.len() + 1;
+    header.push_str(&" ".repeat((64 - unpadded % 64) % 64));
+    header.push('\n');
+    let mut out = Vec::with_capacity(10 + header.len() + data.len() * T::SIZE);
+    out.extend_from_slice(b"\x93NUMPY\x01\x00");
+    out.extend_from_slice(&(header.len() as u16).to_le_bytes());
+    out.extend_from_slice(header.as_bytes());
+    for &v in data {
+        v.to_le(&mut out);
+    }
+    out
+}
+
+/// Write an `.npy` file atomically.
+pub fn write<T: NpyElem>(path: &Path, shape: &[usize], data: &[T]) -> io::Result<()> {
+    crate::write_atomic(path, &to_bytes(shape, data))
+}
+
+fn bad(msg: String) -> io::Error {
+    io::Error::new(io::ErrorKind::InvalidData, msg)
+}
+
+/// Parse `.npy` bytes holding elements of type `T`; returns (shape, data).
+pub fn from_bytes<T: NpyElem>(bytes: &[u8]) -> io::Result<(Vec<usize>, Vec<T>)> {
+    let mut r = bytes;
+    let mut magic = [0u8; 8];
+    r.read_exact(&mut magic)?;
+    if &magic[..6] != b"\x93NUMPY" {
+        return Err(bad("not a .npy file (bad magic)".into()));
+    }
+    let hlen = if magic[6] == 1 {
+        let mut l = [0u8; 2];
+        r.read_exact(&mut l)?;
+        u16::from_le_bytes(l) as usize
+    } else {
+        let mut l = [0u8; 4];
+        r.read_exact(&mut l)?;
+        u32::from_le_bytes(l) as usize
+    };
+    if r.len() < hlen {
+        return Err(bad("truncated .npy header".into()));
+    }
+    let header = std::str::from_utf8(&r[..hlen]).map_err(|_| bad("non-UTF8 .npy header".into()))?;
+    let data = &r[hlen..];
+    let field = |key: &str| -> io::Result<&str> {
+        let k = format!("'{key}':");
+        let i = header.find(&k).ok_or_else(|| bad(format!("npy header lacks {key}")))?;
+        Ok(header[i + k.len()..].trim_start())
+    };
+    let descr = field("descr")?;
+    let descr = descr.trim_start_matches('\'').split('\'').next().unwrap_or("");
+    if descr != T::DESCR && !(T::DESCR == "|u1" && descr == "<u1") {
+        return Err(bad(format!("npy dtype is {descr}, expected {}", T::DESCR)));
+    }
+    if field("fortran_order")?.starts_with("True") {
+        return Err(bad("Fortran-order .npy arrays are not supported".into()));
+    }
+    let shape_s = field("shape")?;
+    let end = shape_s.find(')').ok_or_else(|| bad("bad npy shape".into()))?;
+    let shape: Vec<usize> = shape_s[1..end]
+        .split(',')
+        .map(str::trim)
+        .filter(|s| !s.is_empty())
+        .map(|s| s.parse::<usize>().map_err(|_| bad(format!("bad npy dimension {s}"))))
+        .collect::<io::Result<_>>()?;
+    let n: usize = shape.iter().product();
+    if data.len() < n * T::SIZE {
+        return Err(bad(format!("npy data truncated: {} bytes for {n} elements", data.len())));
+    }
+    let out = data[..n * T::SIZE].chunks_exact(T::SIZE).map(T::from_le).collect();
+    Ok((shape, out))
+}
+
+/// Read an `.npy` file; errors name the file.
+pub fn read<T: NpyElem>(path: &Path) -> io::Result<(Vec<usize>, Vec<T>)> {
+    let bytes = std::fs::read(path).map_err(|e| io::Error::new(e.kind(), format!("{}: {e}", path.display())))?;
+    from_bytes(&bytes).map_err(|e| io::Error::new(e.kind(), format!("{}: {e}", path.display())))
+}
+
+/// Read an `.npy` file as an ndarray of any dimension.
+pub fn read_array<T: NpyElem>(path: &Path) -> io::Result<ndarray::ArrayD<T>> {
+    let (shape, data) = read::<T>(path)?;
+    Ok(ndarray::ArrayD::from_shape_vec(shape, data).expect("shape checked"))
+}
+
+
+/// Stream one array to any writer (for example a member of an `.npz`).
+pub fn write_to<T: NpyElem, W: Write>(w: &mut W, shape: &[usize], data: &[T]) -> io::Result<()> {
+    w.write_all(&to_bytes(shape, data))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn roundtrip_and_header_alignment() {
+        let data: Vec<f32> = (0..12).map(|i| i as f32 * 0.5).collect();
+        let b = to_bytes(&[3, 4], &data);
+        let hlen = u16::from_le_bytes([b[8], b[9]]) as usize;
+        assert_eq!((10 + hlen) % 64, 0);
+        let (shape, back) = from_bytes::<f32>(&b).unwrap();
+        assert_eq!(shape, vec![3, 4]);
+        assert_eq!(back, data);
+        assert!(from_bytes::<i64>(&b).is_err(), "dtype mismatch must be an error");
+    }
+
+    #[test]
+    fn reads_numpy_written_reference() {
+        let p = Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("../../../shared/data/reference-outputs/lite0_coffee224_logits.npy");
+        let (shape, v) = read::<f32>(&p).unwrap();
+        assert_eq!(shape, vec![1000]);
+        assert!(v.iter().all(|x| x.is_finite()));
+    }
+}
