@@ -7,7 +7,9 @@
 pub mod backbone;
 pub mod effnet;
 pub mod keypoints;
+pub mod local;
 pub mod onnx;
+pub mod pipeline;
 pub mod runtime;
 pub mod store;
 pub mod torch;

@@ -150,6 +150,16 @@ mod tests {
     }
 
     #[test]
+    fn npz_roundtrip() {
+        let d = tempfile::tempdir().unwrap();
+        let p = d.path().join("f.npz");
+        write_npz(&p, &[("a", to_bytes(&[2], &[1.5f32, 2.5])), ("b", to_bytes(&[1], &[7i64]))]).unwrap();
+        assert_eq!(read_npz_member::<f32>(&p, "a").unwrap(), (vec![2], vec![1.5, 2.5]));
+        assert_eq!(read_npz_member::<i64>(&p, "b").unwrap().1, vec![7]);
+        assert!(read_npz_member::<f32>(&p, "c").is_err());
+    }
+
+    #[test]
     fn reads_numpy_written_reference() {
         let p = Path::new(env!("CARGO_MANIFEST_DIR"))
             .join("../../../shared/data/reference-outputs/lite0_coffee224_logits.npy");
@@ -157,4 +167,32 @@ mod tests {
         assert_eq!(shape, vec![1000]);
         assert!(v.iter().all(|x| x.is_finite()));
     }
+}
+
+/// Write an `.npz` (a zip of `.npy` members, stored uncompressed as `numpy.savez` does) atomically.
+/// `members` are (name without `.npy`, serialised array from [`to_bytes`]).
+pub fn write_npz(path: &Path, members: &[(&str, Vec<u8>)]) -> io::Result<()> {
+    let mut buf = std::io::Cursor::new(Vec::new());
+    {
+        let mut z = zip::ZipWriter::new(&mut buf);
+        let opts = zip::write::SimpleFileOptions::default().compression_method(zip::CompressionMethod::Stored);
+        for (name, bytes) in members {
+            z.start_file(format!("{name}.npy"), opts).map_err(io::Error::other)?;
+            z.write_all(bytes)?;
+        }
+        z.finish().map_err(io::Error::other)?;
+    }
+    crate::write_atomic(path, buf.get_ref())
+}
+
+/// Read one member of an `.npz`.
+pub fn read_npz_member<T: NpyElem>(path: &Path, name: &str) -> io::Result<(Vec<usize>, Vec<T>)> {
+    let f = std::fs::File::open(path).map_err(|e| io::Error::new(e.kind(), format!("{}: {e}", path.display())))?;
+    let mut z = zip::ZipArchive::new(f).map_err(|e| bad(format!("{}: not an .npz: {e}", path.display())))?;
+    let mut m = z
+        .by_name(&format!("{name}.npy"))
+        .map_err(|_| bad(format!("{}: has no array {name}", path.display())))?;
+    let mut bytes = Vec::new();
+    m.read_to_end(&mut bytes)?;
+    from_bytes(&bytes).map_err(|e| bad(format!("{}: {name}: {e}", path.display())))
 }

@@ -1,5 +1,10 @@
 //! `vpr`: visual place recognition from the command line.
 
+mod bench;
+mod classify;
+mod demo;
+mod features;
+mod inputs;
 mod models;
 
 use anyhow::Result;
@@ -23,6 +28,17 @@ enum Cmd {
         #[command(subcommand)]
         cmd: models::ModelsCmd,
     },
+    /// ImageNet top-5 classes of images (checks the pretrained EfficientNets).
+    Classify(classify::ClassifyArgs),
+    /// Benchmarks beside the reference implementation a user would pick instead.
+    Bench {
+        #[command(subcommand)]
+        cmd: bench::BenchCmd,
+    },
+    /// Run the main job on the embedded sample (a Tokyo 24/7 query and its match).
+    Demo(demo::DemoArgs),
+    /// Local features of images, written as .npz (descriptors, xy, scale, score) per image.
+    Features(features::FeaturesArgs),
 }
 
 fn main() {
@@ -30,6 +46,10 @@ fn main() {
     let home = cli.home.clone().unwrap_or_else(vpr_backbone::store::default_home);
     let r: Result<()> = match cli.cmd {
         Cmd::Models { cmd } => models::run(&home, cmd),
+        Cmd::Bench { cmd } => bench::run(&home, cmd),
+        Cmd::Demo(a) => demo::run(&home, a),
+        Cmd::Classify(a) => classify::run(&home, a),
+        Cmd::Features(a) => features::run(&home, a),
     };
     if let Err(e) = r {
         eprintln!("error: {e:#}");

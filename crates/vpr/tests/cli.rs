@@ -1,0 +1,104 @@
+//! The `vpr` binary on real images and real weights (after `vpr models fetch`), including the bad
+//! inputs a user will eventually feed it.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+fn shared(rel: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data").join(rel)
+}
+
+fn vpr(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_vpr")).args(args).output().expect("run vpr")
+}
+
+fn text(o: &Output) -> String {
+    format!("{}{}", String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr))
+}
+
+/// The first class printed for `image` by `backbone`.
+fn top1(image: &Path, backbone: &str) -> String {
+    let o = vpr(&["classify", image.to_str().unwrap(), "--backbone", backbone, "--top", "1"]);
+    assert!(o.status.success(), "{}", text(&o));
+    let out = String::from_utf8_lossy(&o.stdout).into_owned();
+    let line = out.lines().find(|l| l.trim_start().starts_with("1. ")).expect("a ranked line");
+    line.trim_start()[3..].split(" (class").next().unwrap().to_string()
+}
+
+#[test]
+fn classify_real_photos() {
+    for b in ["effnet-lite0", "effnet-lite2"] {
+        assert_eq!(top1(&shared("imagenet-sanity/coffee.png"), b), "espresso", "{b}");
+        assert_eq!(top1(&shared("imagenet-sanity/chelsea.png"), b), "Egyptian cat", "{b}");
+    }
+}
+
+#[test]
+fn bad_inputs_are_reported_and_skipped() {
+    let d = tempfile::tempdir().unwrap();
+    let real = std::fs::read(shared("tokyo-pair/query/tokyo_query.jpg")).unwrap();
+    let truncated = d.path().join("truncated.jpg");
+    std::fs::write(&truncated, &real[..real.len() / 2]).unwrap();
+    let zero = d.path().join("zero.jpg");
+    std::fs::write(&zero, b"").unwrap();
+    let text_jpg = d.path().join("readme.jpg");
+    std::fs::write(&text_jpg, b"not an image\n").unwrap();
+    // PNG signature + IHDR for 30000 x 30000 (CRC not needed: the size check comes first or the
+    // decoder refuses the chunk; either way it must be a named error).
+    let mut bomb = b"\x89PNG\r\n\x1a\n\0\0\0\x0dIHDR".to_vec();
+    bomb.extend_from_slice(&30000u32.to_be_bytes());
+    bomb.extend_from_slice(&30000u32.to_be_bytes());
+    bomb.extend_from_slice(&[8, 2, 0, 0, 0, 0, 0, 0, 0]);
+    let big = d.path().join("bomb.png");
+    std::fs::write(&big, &bomb).unwrap();
+    let good = shared("tokyo-pair/database/tokyo_db.png");
+    let out = d.path().join("out");
+    let bad = [&truncated, &zero, &text_jpg, &big];
+    let mut args = vec!["features", "--backbone", "xfeat", "--out", out.to_str().unwrap()];
+    args.extend(bad.iter().map(|p| p.to_str().unwrap()));
+    args.push(good.to_str().unwrap());
+    let o = vpr(&args);
+    let t = text(&o);
+    assert!(o.status.success(), "one good image must still succeed:\n{t}");
+    for p in bad {
+        assert!(t.contains(&format!("skipped: {}", p.display())), "{} not reported:\n{t}", p.display());
+    }
+    assert!(t.contains("truncated JPEG") && t.contains("empty file") && t.contains("not a recognised image"), "{t}");
+    assert!(!t.contains("panicked"), "{t}");
+    assert!(out.join("tokyo_db.npz").exists());
+    assert!(!out.join("zero.npz").exists());
+
+    // A directory given to classify (which takes files) is a clear error, not a panic.
+    let o = vpr(&["classify", d.path().to_str().unwrap()]);
+    let t = text(&o);
+    assert!(!o.status.success() && t.contains("is a directory"), "{t}");
+    assert!(!t.contains("panicked"), "{t}");
+}
+
+#[test]
+fn features_npz_is_well_formed() {
+    let d = tempfile::tempdir().unwrap();
+    let img = shared("tokyo-pair/query/tokyo_query.jpg");
+    for (backbone, dim, mode) in [("effnet-lite0", 112, "dense"), ("effnet-lite2", 120, "dense"), ("xfeat", 64, "sparse"), ("xfeat", 64, "dense")] {
+        let out = d.path().join(format!("{backbone}-{mode}"));
+        let o = vpr(&["features", img.to_str().unwrap(), "--backbone", backbone, "--mode", mode, "--top-k", "500", "--out", out.to_str().unwrap()]);
+        assert!(o.status.success(), "{}", text(&o));
+        let f = out.join("tokyo_query.npz");
+        let (shape, desc) = vpr_data::npy::read_npz_member::<f32>(&f, "descriptors").unwrap();
+        assert_eq!(shape, vec![500, dim], "{backbone} {mode}");
+        for row in desc.chunks(dim) {
+            let n: f32 = row.iter().map(|v| v * v).sum();
+            assert!((n - 1.0).abs() < 1e-3);
+        }
+        let (_, size) = vpr_data::npy::read_npz_member::<i64>(&f, "image_size").unwrap();
+        let (xs, xy) = vpr_data::npy::read_npz_member::<f32>(&f, "xy").unwrap();
+        assert_eq!(xs, vec![500, 2]);
+        for p in xy.chunks(2) {
+            assert!(p[0] >= 0.0 && p[0] <= size[0] as f32 && p[1] >= 0.0 && p[1] <= size[1] as f32, "{p:?} outside {size:?}");
+        }
+        let (_, score) = vpr_data::npy::read_npz_member::<f32>(&f, "score").unwrap();
+        assert!(score.windows(2).all(|w| w[0] >= w[1]), "scores sorted best first");
+    }
+    let o = vpr(&["features", img.to_str().unwrap(), "--backbone", "effnet-lite0", "--mode", "sparse", "--out", d.path().to_str().unwrap()]);
+    assert!(!o.status.success() && text(&o).contains("only xfeat"));
+}
