@@ -4,6 +4,7 @@
 pub mod atomic;
 pub mod image_io;
 pub mod npy;
+pub mod pickle;
 
 pub use atomic::write_atomic;
 pub use image_io::{load_rgb, ImageError, ImageLimits};

@@ -11,7 +11,6 @@ pub mod evaluate;
 pub mod import;
 pub mod metrics;
 pub mod npy_object;
-pub mod pickle;
 pub mod truth;
 
 pub use dataset::{Dataset, Item, Positives, ThresholdPositives};

@@ -5,7 +5,7 @@
 use std::path::Path;
 
 use crate::error::{EvalError, Result};
-use crate::pickle::{self, Pickle, Value};
+use vpr_data::pickle::{self, Pickle, Value};
 
 /// The header fields of an `.npy` file and where its payload starts.
 #[derive(Debug, Clone, PartialEq)]

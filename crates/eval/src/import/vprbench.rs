@@ -11,7 +11,7 @@ use crate::dataset::{Dataset, Item, Positives};
 use crate::error::{EvalError, Result};
 use crate::import::list_images;
 use crate::npy_object::read_object_array;
-use crate::pickle::Value;
+use vpr_data::pickle::Value;
 
 /// The rows of a `ground_truth_new.npy`: `(query index, positive reference indices)`.
 pub fn read_ground_truth(path: &Path) -> Result<Vec<(usize, Vec<usize>)>> {

@@ -1,5 +1,6 @@
 //! A small, safe subset of Python's pickle protocol (0-2, plus the framing-free opcodes of 3-4),
-//! enough to read the numpy object arrays that VPR-Bench stores in `ground_truth_new.npy`.
+//! enough to read the numpy object arrays that VPR-Bench stores in `ground_truth_new.npy` and the
+//! tensor records of PyTorch weight files (which name their storages by persistent id).
 //!
 //! Nothing is ever executed: `GLOBAL` only records a name and `REDUCE`/`BUILD` only record their
 //! arguments, so an untrusted file can at worst fail to parse. The interpretation of the resulting
@@ -20,6 +21,9 @@ pub enum Value {
     Ref(usize),
     /// A `module name` pair from `GLOBAL`.
     Global(String, String),
+    /// A persistent id (`BINPERSID`): a reference to data outside the pickle, such as a PyTorch
+    /// storage; resolving it is the caller's business.
+    Persistent(Box<Value>),
 }
 
 /// Mutable containers referenced by [`Value::Ref`].
@@ -55,6 +59,17 @@ impl Pickle {
         }
     }
 
+    /// Follow a reference to its dict entries.
+    pub fn dict<'a>(&'a self, v: &'a Value) -> Option<&'a [(Value, Value)]> {
+        match v {
+            Value::Ref(i) => match &self.nodes[*i] {
+                Node::Dict(d) => Some(d),
+                _ => None,
+            },
+            _ => None,
+        }
+    }
+
     /// Follow a reference to an object node.
     pub fn object(&self, v: &Value) -> Option<(&Value, &Value, Option<&Value>)> {
         match v {
@@ -69,7 +84,15 @@ impl Pickle {
 
 /// Parse pickle bytes; errors say which opcode at which byte offset failed.
 pub fn parse(data: &[u8]) -> Result<Pickle, String> {
-    Machine { data, pos: 0, stack: Vec::new(), marks: Vec::new(), memo: Vec::new(), nodes: Vec::new() }.run()
+    parse_prefix(data).map(|(p, _)| p)
+}
+
+/// Parse the pickle at the start of `data`, returning it and the number of bytes it took (files such
+/// as PyTorch's legacy format hold several pickles back to back, then raw data).
+pub fn parse_prefix(data: &[u8]) -> Result<(Pickle, usize), String> {
+    let mut m = Machine { data, pos: 0, stack: Vec::new(), marks: Vec::new(), memo: Vec::new(), nodes: Vec::new() };
+    let p = m.run()?;
+    Ok((p, m.pos))
 }
 
 struct Machine<'a> {
@@ -148,7 +171,7 @@ impl Machine<'_> {
         }
     }
 
-    fn run(mut self) -> Result<Pickle, String> {
+    fn run(&mut self) -> Result<Pickle, String> {
         loop {
             let at = self.pos;
             let op = self.u8()?;
@@ -166,7 +189,7 @@ impl Machine<'_> {
                 }
                 b'.' => {
                     let root = self.pop()?;
-                    return Ok(Pickle { root, nodes: self.nodes });
+                    return Ok(Pickle { root, nodes: std::mem::take(&mut self.nodes) });
                 }
                 b'(' => self.marks.push(self.stack.len()),
                 b'N' => self.stack.push(Value::None),
@@ -301,8 +324,18 @@ impl Machine<'_> {
                 b'R' => {
                     let args = self.pop()?;
                     let callable = self.pop()?;
-                    let v = self.node(Node::Object { callable, args, state: None });
+                    // `OrderedDict()` (how PyTorch pickles a state dict) is filled by SETITEMS like a
+                    // dict, so it becomes one; every other call is only recorded.
+                    let v = match &callable {
+                        Value::Global(m, n) if m == "collections" && n == "OrderedDict" => self.node(Node::Dict(Vec::new())),
+                        _ => self.node(Node::Object { callable, args, state: None }),
+                    };
                     self.stack.push(v);
+                }
+                b'Q' => {
+                    // BINPERSID
+                    let pid = self.pop()?;
+                    self.stack.push(Value::Persistent(Box::new(pid)));
                 }
                 0x81 => {
                     // NEWOBJ
@@ -317,6 +350,8 @@ impl Machine<'_> {
                     match obj {
                         Value::Ref(i) => match &mut self.nodes[i] {
                             Node::Object { state, .. } => *state = Some(st),
+                            // An OrderedDict's BUILD carries attributes such as `_metadata`.
+                            Node::Dict(_) => {}
                             _ => return Err(format!("pickle BUILD on a non-object at byte {at}")),
                         },
                         _ => return Err(format!("pickle BUILD on a non-object at byte {at}")),
