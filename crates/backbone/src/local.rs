@@ -14,7 +14,7 @@ use crate::keypoints::{detect_and_compute, KeypointConfig};
 use crate::{Backbone, Kind};
 use anyhow::{bail, Result};
 use image::RgbImage;
-use ndarray::{s, Array2, Array4, ArrayView3, Axis, Ix3};
+use ndarray::{s, Array2, Array4, ArrayView2, ArrayView3, Axis, Ix3};
 
 /// Local features of one image.
 #[derive(Clone, Debug, Default)]
@@ -32,11 +32,42 @@ pub struct LocalFeatures {
 }
 
 impl LocalFeatures {
+    /// Build a feature set with unit scales, checking that the parts agree and are finite.
+    pub fn new(desc: Array2<f32>, xy: Array2<f32>, score: Vec<f32>, image_size: (u32, u32)) -> Result<Self, String> {
+        let scale = vec![1.0; desc.nrows()];
+        let f = LocalFeatures { desc, xy, scale, score, image_size };
+        f.validate()?;
+        Ok(f)
+    }
+
+    /// Check the invariants: one xy pair, score and scale per descriptor, a positive image size,
+    /// finite values. Fields are public, so consumers re-check before trusting them.
+    pub fn validate(&self) -> Result<(), String> {
+        let n = self.desc.nrows();
+        if self.xy.dim() != (n, 2) {
+            return Err(format!("local features: xy is {:?}, expected ({n}, 2)", self.xy.dim()));
+        }
+        if self.score.len() != n || self.scale.len() != n {
+            return Err(format!("local features: {n} descriptors but {} scores, {} scales", self.score.len(), self.scale.len()));
+        }
+        if self.image_size.0 == 0 || self.image_size.1 == 0 {
+            return Err(format!("local features: image size must be positive, got {:?}", self.image_size));
+        }
+        if self.desc.iter().chain(self.xy.iter()).any(|v| !v.is_finite()) {
+            return Err("local features: non-finite descriptor or position".into());
+        }
+        Ok(())
+    }
+
     pub fn len(&self) -> usize {
         self.desc.nrows()
     }
     pub fn is_empty(&self) -> bool {
         self.len() == 0
+    }
+    /// Descriptor dimension.
+    pub fn dim(&self) -> usize {
+        self.desc.ncols()
     }
 }
 
@@ -90,39 +121,136 @@ pub fn prepare(img: &RgbImage, max_side: u32) -> Prepared {
     Prepared { tensor, original: (w, h), factor: (w as f32 / nw as f32, h as f32 / nh as f32) }
 }
 
-/// Dense top-K selection on a (C, H, W) map: `scores` per cell (row-major), cells of `stride` px.
-pub fn dense_top_k(map: ArrayView3<f32>, scores: &[f32], stride: f32, k: usize, p: &Prepared) -> LocalFeatures {
+/// Where per-location selection scores come from.
+#[derive(Debug, Clone, Copy)]
+pub enum ScoreSource<'a> {
+    /// L2 norm of the activation vector at each location (DELF without the attention head: strong
+    /// activations ~ salient structure).
+    ActivationNorm,
+    /// An externally computed H x W map aligned with the feature map (XFeat reliability, or a
+    /// learned attention later).
+    Map(ArrayView2<'a, f32>),
+}
+
+/// Parameters of [`select_top_k`].
+#[derive(Debug, Clone, PartialEq)]
+pub struct SelectConfig {
+    /// Keep at most this many locations (highest scores first).
+    pub top_k: usize,
+    /// Drop locations whose score is below this value.
+    pub min_score: Option<f32>,
+    /// Pixel stride of the feature map (one cell covers stride x stride network pixels).
+    pub stride: f32,
+    /// Image size (width, height) in pixels; None means (W * stride, H * stride).
+    pub image_size: Option<(u32, u32)>,
+    /// L2-normalise each kept descriptor (DELF-style); false keeps raw (ReLU, non-negative)
+    /// activations, as MAC/SPoC/GeM expect.
+    pub normalize: bool,
+}
+
+impl SelectConfig {
+    /// Top 1000, no threshold, image size from the map, normalised rows.
+    pub fn with_stride(stride: f32) -> Self {
+        SelectConfig { top_k: DEFAULT_TOP_K, min_score: None, stride, image_size: None, normalize: true }
+    }
+}
+
+/// Default number of locations kept per image (DELF keeps up to 1000).
+pub const DEFAULT_TOP_K: usize = 1000;
+
+fn activation_norms(map: ArrayView3<f32>) -> Vec<f32> {
+    let (_, h, w) = map.dim();
+    let mut s = vec![0f32; h * w];
+    for ch in map.axis_iter(Axis(0)) {
+        for (v, acc) in ch.iter().zip(s.iter_mut()) {
+            *acc += v * v;
+        }
+    }
+    s.iter_mut().for_each(|v| *v = v.sqrt());
+    s
+}
+
+/// Select the `top_k` best-scoring locations of a dense (C, H, W) map. Rows come out sorted by
+/// decreasing score (ties: row-major order), positions at the cell centres in map-pixel units.
+pub fn select_top_k(map: ArrayView3<f32>, score: ScoreSource<'_>, cfg: &SelectConfig) -> Result<LocalFeatures> {
     let (c, h, w) = map.dim();
-    let mut order: Vec<usize> = (0..h * w).collect();
-    order.sort_by(|&a, &b| scores[b].partial_cmp(&scores[a]).unwrap_or(std::cmp::Ordering::Equal));
-    order.truncate(k);
+    if !(cfg.stride.is_finite() && cfg.stride > 0.0) {
+        bail!("stride must be positive, got {}", cfg.stride);
+    }
+    if map.iter().any(|v| !v.is_finite()) {
+        bail!("non-finite value in the feature map");
+    }
+    let scores: Vec<f32> = match score {
+        ScoreSource::ActivationNorm => activation_norms(map),
+        ScoreSource::Map(m) => {
+            if m.dim() != (h, w) {
+                bail!("score map is {:?}, the feature map is {h}x{w}", m.dim());
+            }
+            if m.iter().any(|v| v.is_nan()) {
+                bail!("NaN in the score map");
+            }
+            m.iter().copied().collect()
+        }
+    };
+    let mut order: Vec<usize> = (0..h * w).filter(|&i| cfg.min_score.is_none_or(|t| scores[i] >= t)).collect();
+    order.sort_by(|&a, &b| scores[b].total_cmp(&scores[a]).then(a.cmp(&b)));
+    order.truncate(cfg.top_k);
     let n = order.len();
     let mut desc = Array2::<f32>::zeros((n, c));
     let mut xy = Array2::<f32>::zeros((n, 2));
-    let mut score = Vec::with_capacity(n);
-    for (i, &cell) in order.iter().enumerate() {
-        let (row, col) = (cell / w, cell % w);
-        let v = map.slice(s![.., row, col]);
-        let norm = v.dot(&v).sqrt().max(1e-12);
-        desc.row_mut(i).assign(&(&v / norm));
-        xy[[i, 0]] = (col as f32 + 0.5) * stride * p.factor.0;
-        xy[[i, 1]] = (row as f32 + 0.5) * stride * p.factor.1;
-        score.push(scores[cell]);
+    for (r, &loc) in order.iter().enumerate() {
+        let (row, col) = (loc / w, loc % w);
+        desc.row_mut(r).assign(&map.slice(s![.., row, col]));
+        xy[[r, 0]] = (col as f32 + 0.5) * cfg.stride;
+        xy[[r, 1]] = (row as f32 + 0.5) * cfg.stride;
     }
-    let scale = vec![stride * p.factor.0.max(p.factor.1); n];
-    LocalFeatures { desc, xy, scale, score, image_size: p.original }
+    if cfg.normalize {
+        l2_normalize_rows(&mut desc);
+    }
+    let image_size = cfg.image_size.unwrap_or(((w as f32 * cfg.stride).round() as u32, (h as f32 * cfg.stride).round() as u32));
+    let score = order.iter().map(|&i| scores[i]).collect();
+    Ok(LocalFeatures { desc, xy, scale: vec![cfg.stride; n], score, image_size })
 }
 
-fn l2_scores(map: ArrayView3<f32>) -> Vec<f32> {
-    let (c, h, w) = map.dim();
-    let mut out = vec![0f32; h * w];
-    for k in 0..c {
-        for (o, v) in out.iter_mut().zip(map.index_axis(Axis(0), k).iter()) {
-            *o += v * v;
+/// Every location of the map in row-major order (row i is location i, score = activation norm):
+/// the dense set used to run R-MAC or the spatial methods on a full map.
+pub fn all_locations(map: ArrayView3<f32>, stride: f32, normalize: bool) -> Result<LocalFeatures> {
+    let (_, h, w) = map.dim();
+    let cfg = SelectConfig { top_k: h * w, min_score: None, stride, image_size: None, normalize };
+    let mut f = select_top_k(map, ScoreSource::Map(ndarray::ArrayView2::from_shape((h, w), &vec![0f32; h * w])?), &cfg)?;
+    f.score = activation_norms(map);
+    Ok(f)
+}
+
+/// Scale every row to unit L2 norm; rows with norm below 1e-12 (all-zero activations) are left as
+/// they are rather than turned into NaN.
+pub fn l2_normalize_rows(x: &mut Array2<f32>) {
+    for mut r in x.rows_mut() {
+        let n = r.dot(&r).sqrt();
+        if n > 1e-12 {
+            r.mapv_inplace(|v| v / n);
         }
     }
-    out.iter_mut().for_each(|v| *v = v.sqrt());
-    out
+}
+
+/// Scale `v` to unit L2 norm in place (unchanged if its norm is below 1e-12). The norm is summed in
+/// f64: global descriptors reach 200,000 dimensions.
+pub fn l2_normalize(v: &mut [f32]) {
+    let n = v.iter().map(|&x| f64::from(x) * f64::from(x)).sum::<f64>().sqrt();
+    if n > 1e-12 {
+        let inv = (1.0 / n) as f32;
+        v.iter_mut().for_each(|x| *x *= inv);
+    }
+}
+
+/// Map network-pixel positions and scales of `f` to original-image pixels.
+fn to_original(mut f: LocalFeatures, p: &Prepared) -> LocalFeatures {
+    f.xy.column_mut(0).mapv_inplace(|v| v * p.factor.0);
+    f.xy.column_mut(1).mapv_inplace(|v| v * p.factor.1);
+    let s = p.factor.0.max(p.factor.1);
+    f.scale.iter_mut().for_each(|v| *v *= s);
+    f.image_size = p.original;
+    f
 }
 
 /// Extract local features of a batch of prepared images that share one network size.
@@ -143,10 +271,10 @@ pub fn extract_batch(net: &mut Backbone, batch: &[&Prepared], cfg: ExtractConfig
     match net.kind {
         Kind::EffnetLite0 | Kind::EffnetLite2 => {
             let Some(i) = find("s16") else { bail!("backbone session lacks the s16 output") };
+            let sel = SelectConfig { top_k: cfg.top_k, ..SelectConfig::with_stride(16.0) };
             for (b, p) in batch.iter().enumerate() {
                 let map = outs[i].index_axis(Axis(0), b).into_dimensionality::<Ix3>()?;
-                let scores = l2_scores(map);
-                result.push(dense_top_k(map, &scores, 16.0, cfg.top_k, p));
+                result.push(to_original(select_top_k(map, ScoreSource::ActivationNorm, &sel)?, p));
             }
         }
         Kind::Xfeat => {
@@ -158,23 +286,16 @@ pub fn extract_batch(net: &mut Backbone, batch: &[&Prepared], cfg: ExtractConfig
                 let rel = outs[ri].index_axis(Axis(0), b).into_dimensionality::<Ix3>()?;
                 match cfg.mode {
                     Mode::Dense => {
-                        let scores: Vec<f32> = rel.iter().copied().collect();
-                        result.push(dense_top_k(feats, &scores, 8.0, cfg.top_k, p));
+                        let sel = SelectConfig { top_k: cfg.top_k, ..SelectConfig::with_stride(8.0) };
+                        let score = ScoreSource::Map(rel.index_axis(Axis(0), 0));
+                        result.push(to_original(select_top_k(feats, score, &sel)?, p));
                     }
                     Mode::Sparse => {
                         let logits = outs[ki].index_axis(Axis(0), b).into_dimensionality::<Ix3>()?;
                         let kp = detect_and_compute(feats, logits, rel, KeypointConfig { top_k: cfg.top_k, ..Default::default() });
-                        let mut xy = kp.xy;
-                        xy.column_mut(0).mapv_inplace(|v| v * p.factor.0);
-                        xy.column_mut(1).mapv_inplace(|v| v * p.factor.1);
-                        let n = xy.nrows();
-                        result.push(LocalFeatures {
-                            desc: kp.descriptors,
-                            xy,
-                            scale: vec![p.factor.0.max(p.factor.1); n],
-                            score: kp.scores,
-                            image_size: p.original,
-                        });
+                        let n = kp.xy.nrows();
+                        let f = LocalFeatures { desc: kp.descriptors, xy: kp.xy, scale: vec![1.0; n], score: kp.scores, image_size: p.original };
+                        result.push(to_original(f, p));
                     }
                 }
             }
@@ -201,9 +322,13 @@ mod tests {
         // 2 channels, 2x3 map; the cell (1, 2) has the largest norm, then (0, 0).
         let map = ndarray::Array3::from_shape_vec((2, 2, 3), vec![3., 0., 0., 0., 0., 6., 4., 1., 0., 0., 0., 8.]).unwrap();
         let p = Prepared { tensor: Array4::zeros((1, 3, 32, 48)), original: (96, 64), factor: (2.0, 2.0) };
-        let f = dense_top_k(map.view(), &l2_scores(map.view()), 16.0, 2, &p);
+        let sel = SelectConfig { top_k: 2, ..SelectConfig::with_stride(16.0) };
+        let f = to_original(select_top_k(map.view(), ScoreSource::ActivationNorm, &sel).unwrap(), &p);
         assert_eq!(f.score, vec![10.0, 5.0]);
         assert_eq!(f.xy.row(0).to_vec(), vec![(2.0 + 0.5) * 32.0, (1.0 + 0.5) * 32.0]);
         assert_eq!(f.desc.row(1).to_vec(), vec![0.6, 0.8]);
+        assert_eq!(f.scale, vec![32.0, 32.0]);
+        assert_eq!(f.image_size, (96, 64));
+        f.validate().unwrap();
     }
 }
