@@ -85,11 +85,14 @@ pub struct ExtractConfig {
     /// Longer image side is scaled down to at most this many pixels before the network.
     pub max_side: u32,
     pub mode: Mode,
+    /// L2-normalise dense descriptors (DELF-style); false keeps raw activations for MAC/SPoC/GeM.
+    /// XFeat keypoint descriptors are always unit vectors.
+    pub normalize: bool,
 }
 
 impl Default for ExtractConfig {
     fn default() -> Self {
-        ExtractConfig { top_k: 1000, max_side: 640, mode: Mode::Dense }
+        ExtractConfig { top_k: 1000, max_side: 640, mode: Mode::Dense, normalize: true }
     }
 }
 
@@ -271,7 +274,7 @@ pub fn extract_batch(net: &mut Backbone, batch: &[&Prepared], cfg: ExtractConfig
     match net.kind {
         Kind::EffnetLite0 | Kind::EffnetLite2 => {
             let Some(i) = find("s16") else { bail!("backbone session lacks the s16 output") };
-            let sel = SelectConfig { top_k: cfg.top_k, ..SelectConfig::with_stride(16.0) };
+            let sel = SelectConfig { top_k: cfg.top_k, normalize: cfg.normalize, ..SelectConfig::with_stride(16.0) };
             for (b, p) in batch.iter().enumerate() {
                 let map = outs[i].index_axis(Axis(0), b).into_dimensionality::<Ix3>()?;
                 result.push(to_original(select_top_k(map, ScoreSource::ActivationNorm, &sel)?, p));
@@ -286,7 +289,7 @@ pub fn extract_batch(net: &mut Backbone, batch: &[&Prepared], cfg: ExtractConfig
                 let rel = outs[ri].index_axis(Axis(0), b).into_dimensionality::<Ix3>()?;
                 match cfg.mode {
                     Mode::Dense => {
-                        let sel = SelectConfig { top_k: cfg.top_k, ..SelectConfig::with_stride(8.0) };
+                        let sel = SelectConfig { top_k: cfg.top_k, normalize: cfg.normalize, ..SelectConfig::with_stride(8.0) };
                         let score = ScoreSource::Map(rel.index_axis(Axis(0), 0));
                         result.push(to_original(select_top_k(feats, score, &sel)?, p));
                     }

@@ -15,8 +15,10 @@ pub mod kmeans;
 pub mod linalg;
 pub mod local;
 pub mod methods;
+pub mod model;
 mod nearest;
 pub mod pca;
+pub mod pipeline;
 
 pub use error::{PoolError, Result};
 pub use kmeans::{Codebook, IterationReport, KMeansConfig};

@@ -144,7 +144,7 @@ fn backbone(home: &Path, a: BackboneArgs) -> Result<()> {
         let mut bare = Net::from_onnx(home, &onnx, opts)?;
         let mut net = Backbone::load(home, kind, Head::LocalFeatures, opts)?;
         let mode = if kind == Kind::Xfeat { Mode::Sparse } else { Mode::Dense };
-        let cfg = ExtractConfig { top_k: 1000, max_side: 640, mode };
+        let cfg = ExtractConfig { top_k: 1000, max_side: 640, mode, normalize: true };
         let out_dir = scratch.path().join("out");
         std::fs::create_dir_all(&out_dir)?;
         for &b in &a.batch {

@@ -73,7 +73,7 @@ pub fn run(home: &Path, a: DemoArgs) -> Result<()> {
     for kind in Kind::ALL {
         let mut net = Backbone::load(home, kind, Head::LocalFeatures, SessionOptions::default())?;
         let mode = if kind == Kind::Xfeat { Mode::Sparse } else { Mode::Dense };
-        let cfg = ExtractConfig { top_k: 1000, max_side: 640, mode };
+        let cfg = ExtractConfig { top_k: 1000, max_side: 640, mode, normalize: true };
         let mut feats = Vec::new();
         vpr_backbone::pipeline::extract_images(&mut net, &imgs, cfg, 2, Default::default(), |i, r| {
             let f = r.map_err(anyhow::Error::msg)?;

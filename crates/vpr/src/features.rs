@@ -68,7 +68,7 @@ pub fn config(kind: Kind, a: &FeaturesArgs) -> Result<ExtractConfig> {
         (Some(ModeArg::Sparse), _) | (None, Kind::Xfeat) => Mode::Sparse,
         _ => Mode::Dense,
     };
-    Ok(ExtractConfig { top_k: a.top_k, max_side: a.max_side, mode })
+    Ok(ExtractConfig { top_k: a.top_k, max_side: a.max_side, mode, normalize: true })
 }
 
 pub fn run(home: &Path, a: FeaturesArgs) -> Result<()> {

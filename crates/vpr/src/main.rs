@@ -6,6 +6,7 @@ mod demo;
 mod features;
 mod inputs;
 mod models;
+mod train;
 
 use anyhow::Result;
 use clap::{Parser, Subcommand};
@@ -35,6 +36,10 @@ enum Cmd {
         #[command(subcommand)]
         cmd: bench::BenchCmd,
     },
+    /// Train a pipeline (local PCA, codebook, pooled PCA) on a folder of images: one model file.
+    Train(train::TrainArgs),
+    /// Global descriptors of images with a trained model, as .npy.
+    Describe(train::DescribeArgs),
     /// Run the main job on the embedded sample (a Tokyo 24/7 query and its match).
     Demo(demo::DemoArgs),
     /// Local features of images, written as .npz (descriptors, xy, scale, score) per image.
@@ -47,6 +52,8 @@ fn main() {
     let r: Result<()> = match cli.cmd {
         Cmd::Models { cmd } => models::run(&home, cmd),
         Cmd::Bench { cmd } => bench::run(&home, cmd),
+        Cmd::Train(a) => train::train(&home, a),
+        Cmd::Describe(a) => train::describe(&home, a),
         Cmd::Demo(a) => demo::run(&home, a),
         Cmd::Classify(a) => classify::run(&home, a),
         Cmd::Features(a) => features::run(&home, a),

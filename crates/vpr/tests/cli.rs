@@ -102,3 +102,43 @@ fn features_npz_is_well_formed() {
     let o = vpr(&["features", img.to_str().unwrap(), "--backbone", "effnet-lite0", "--mode", "sparse", "--out", d.path().to_str().unwrap()]);
     assert!(!o.status.success() && text(&o).contains("only xfeat"));
 }
+
+#[test]
+fn train_and_describe_real_images() {
+    let d = tempfile::tempdir().unwrap();
+    let model = d.path().join("gp.vprm");
+    let images = shared("gardens-point-mini/ref");
+    let o = vpr(&[
+        "train", "--images", images.to_str().unwrap(), "--pipeline",
+        "effnet-lite0/s16/top300/pca40 | spvp(1,2;k=32) | pca-w(64)", "--kmeans-iters", "8", "--out", model.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", text(&o));
+    let out = d.path().join("q.npy");
+    let q = shared("gardens-point-mini/query");
+    let o = vpr(&["describe", "--model", model.to_str().unwrap(), q.to_str().unwrap(), "--out", out.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", text(&o));
+    let (shape, v) = vpr_data::npy::read::<f32>(&out).unwrap();
+    // 10 reference images allow 10 PCA components.
+    assert_eq!(shape, vec![10, 10]);
+    for row in v.chunks(10) {
+        assert!((row.iter().map(|x| x * x).sum::<f32>() - 1.0).abs() < 1e-3);
+    }
+    assert_eq!(std::fs::read_to_string(out.with_extension("txt")).unwrap().lines().count(), 10);
+
+    // Asked for another backbone than the model was trained on.
+    let o = vpr(&["describe", "--model", model.to_str().unwrap(), "--backbone", "xfeat", q.to_str().unwrap(), "--out", out.to_str().unwrap()]);
+    assert!(!o.status.success() && text(&o).contains("trained on effnet-lite0"), "{}", text(&o));
+    // A truncated model file, and one of another format version.
+    let bytes = std::fs::read(&model).unwrap();
+    let cut = d.path().join("cut.vprm");
+    std::fs::write(&cut, &bytes[..bytes.len() - 1000]).unwrap();
+    let o = vpr(&["describe", "--model", cut.to_str().unwrap(), q.to_str().unwrap(), "--out", out.to_str().unwrap()]);
+    assert!(!o.status.success() && text(&o).contains("cut.vprm") && text(&o).contains("checksum"), "{}", text(&o));
+    let mut v2 = bytes.clone();
+    v2[8] = 2;
+    let other = d.path().join("v2.vprm");
+    std::fs::write(&other, &v2).unwrap();
+    let o = vpr(&["describe", "--model", other.to_str().unwrap(), q.to_str().unwrap(), "--out", out.to_str().unwrap()]);
+    assert!(!o.status.success() && text(&o).contains("format version 2"), "{}", text(&o));
+    assert!(!text(&o).contains("panicked"));
+}

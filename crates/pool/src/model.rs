@@ -1,0 +1,495 @@
+//! The trained pipeline as ONE self-describing file: the pipeline string and its parsed form, the
+//! backbone and the sha256 of its weights, every learned array (local PCA, codebook, IDF, pooled
+//! PCA), the seed and a summary of the training set. A descriptor can therefore never be computed
+//! with settings other than those the model was trained with.
+//!
+//! File layout: `VPRMODEL` (8 bytes) | format version (u32 LE) | safetensors bytes (arrays, with
+//! the JSON header under the metadata key `vpr`) | sha256 of everything before it (32 bytes).
+//! Written atomically.
+
+use crate::error::PoolError;
+use crate::kmeans::{sample_rows, Codebook, KMeansConfig};
+use crate::local::{l2_normalize, l2_normalize_rows, LocalFeatures};
+use crate::methods::{rmac_features, Idf, PoolInput, PoolingMethod, PyramidLayout, SpvpPca, SpvpProjection};
+use crate::pca::{Pca, PcaConfig};
+use crate::pipeline::{Layer, LocalTransform, PipelineSpec, Reduction, Selection};
+use anyhow::{anyhow, bail, Context, Result};
+use ndarray::{Array1, Array2};
+use serde::{Deserialize, Serialize};
+use sha2::{Digest, Sha256};
+use std::collections::BTreeMap;
+use std::path::Path;
+use vpr_backbone::local::{ExtractConfig, Mode};
+
+pub const FORMAT_VERSION: u32 = 1;
+const MAGIC: &[u8; 8] = b"VPRMODEL";
+
+/// What the model was trained on and how long it took.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct TrainingSummary {
+    pub images_listed: usize,
+    pub images_used: usize,
+    pub images_skipped: usize,
+    pub local_features: usize,
+    pub local_pca_samples: usize,
+    pub codebook_samples: usize,
+    pub kmeans_inertia: Vec<f64>,
+    pub reduction_samples: usize,
+    pub reduction_dim_requested: usize,
+    pub reduction_dim_used: usize,
+    pub seconds: f64,
+}
+
+/// The JSON part of the artefact.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ModelHeader {
+    pub format_version: u32,
+    pub vpr_version: String,
+    /// The pipeline in its canonical string form.
+    pub pipeline: String,
+    pub spec: PipelineSpec,
+    pub backbone_weights_sha256: String,
+    pub max_side: u32,
+    pub seed: u64,
+    /// Length of the descriptors this model produces.
+    pub output_dim: usize,
+    pub training: TrainingSummary,
+    /// (whiten, absolute eps) of every stored PCA, by array prefix.
+    pub pcas: BTreeMap<String, (bool, f32)>,
+}
+
+/// The pooled-vector reduction.
+#[derive(Debug, Clone)]
+pub enum ReductionModel {
+    Pca(Pca),
+    Patch(SpvpPca),
+}
+
+/// A trained pipeline.
+#[derive(Debug, Clone)]
+pub struct Model {
+    pub header: ModelHeader,
+    pub local_pca: Option<Pca>,
+    pub codebook: Option<Codebook>,
+    pub idf: Option<Idf>,
+    pub reduction: Option<ReductionModel>,
+}
+
+/// How the backbone must extract local features for `spec`.
+pub fn extract_config(spec: &PipelineSpec, max_side: u32) -> ExtractConfig {
+    ExtractConfig {
+        top_k: match spec.selection {
+            Selection::TopK(k) => k,
+            Selection::All => usize::MAX,
+        },
+        max_side,
+        mode: if spec.layer == Layer::Keypoints { Mode::Sparse } else { Mode::Dense },
+        normalize: spec.local != LocalTransform::Raw,
+    }
+}
+
+fn apply_local(local_pca: Option<&Pca>, f: &LocalFeatures) -> Result<LocalFeatures> {
+    let Some(pca) = local_pca else { return Ok(f.clone()) };
+    let mut g = f.clone();
+    l2_normalize_rows(&mut g.desc);
+    g.desc = pca.transform(g.desc.view())?;
+    l2_normalize_rows(&mut g.desc);
+    Ok(g)
+}
+
+fn pool_one(spec: &PipelineSpec, cb: Option<&Codebook>, idf: Option<&Idf>, f: &LocalFeatures) -> Result<Vec<f32>> {
+    if let PoolingMethod::Rmac { levels } = spec.pooling {
+        // R-MAC's regions are laid on the feature grid; the cell size is the features' scale.
+        let stride = f.scale.first().copied().unwrap_or(16.0);
+        return Ok(rmac_features(f, stride, levels)?);
+    }
+    let mut input = PoolInput::new(f);
+    if let Some(cb) = cb {
+        input = input.with_codebook(cb);
+    }
+    if let Some(idf) = idf {
+        input = input.with_idf(idf);
+    }
+    Ok(spec.pooling.pool(&input)?)
+}
+
+impl Model {
+    /// The descriptor of one image's local features (L2-normalised).
+    pub fn describe(&self, f: &LocalFeatures) -> Result<Vec<f32>> {
+        let g = apply_local(self.local_pca.as_ref(), f)?;
+        let pooled = pool_one(&self.header.spec, self.codebook.as_ref(), self.idf.as_ref(), &g)?;
+        let mut out = match &self.reduction {
+            None => pooled,
+            Some(ReductionModel::Pca(p)) => p.transform_vec(&pooled)?,
+            Some(ReductionModel::Patch(p)) => p.apply(&pooled)?,
+        };
+        l2_normalize(&mut out);
+        Ok(out)
+    }
+
+    pub fn extract_config(&self) -> ExtractConfig {
+        extract_config(&self.header.spec, self.header.max_side)
+    }
+
+    /// Check that descriptors of this model can be computed with the backbone `name` whose weight
+    /// file has sha256 `weights_sha256`.
+    pub fn check_backbone(&self, name: &str, weights_sha256: &str) -> Result<()> {
+        let want = &self.header.spec.backbone;
+        if name != want {
+            bail!("the model was trained on {want} features, not {name}: describe with --backbone {want} (or train a model for {name})");
+        }
+        if weights_sha256 != self.header.backbone_weights_sha256 {
+            bail!(
+                "the {name} weights installed (sha256 {weights_sha256}) differ from those the model was trained with ({})",
+                self.header.backbone_weights_sha256
+            );
+        }
+        Ok(())
+    }
+
+    // ---- serialisation ----
+
+    /// Every PCA of the model with its array-name prefix.
+    fn pcas(&self) -> Vec<(String, &Pca)> {
+        let mut out = Vec::new();
+        if let Some(p) = &self.local_pca {
+            out.push(("local_pca".to_string(), p));
+        }
+        match &self.reduction {
+            Some(ReductionModel::Pca(p)) => out.push(("reduction".to_string(), p)),
+            Some(ReductionModel::Patch(sp)) => {
+                out.extend((0..sp.layout.n_patches()).filter_map(|i| sp.pca_for(i).map(|p| (format!("reduction.patch{i}"), p))))
+            }
+            None => {}
+        }
+        out
+    }
+
+    /// Serialise to the artefact bytes.
+    pub fn to_bytes(&self) -> Result<Vec<u8>> {
+        let mut arrays: Vec<(String, Vec<usize>, Vec<f32>)> = Vec::new();
+        for (name, p) in self.pcas() {
+            arrays.push((format!("{name}.mean"), vec![p.mean.len()], p.mean.to_vec()));
+            arrays.push((format!("{name}.components"), p.components.shape().to_vec(), p.components.iter().copied().collect()));
+            arrays.push((format!("{name}.eigenvalues"), vec![p.eigenvalues.len()], p.eigenvalues.to_vec()));
+        }
+        if let Some(cb) = &self.codebook {
+            arrays.push(("codebook".into(), cb.centroids.shape().to_vec(), cb.centroids.iter().copied().collect()));
+        }
+        if let Some(idf) = &self.idf {
+            arrays.push(("idf".into(), vec![idf.weights.len()], idf.weights.clone()));
+        }
+        let header = &self.header;
+        let raw: Vec<(String, Vec<usize>, Vec<u8>)> =
+            arrays.into_iter().map(|(n, s, d)| (n, s, d.iter().flat_map(|v| v.to_le_bytes()).collect())).collect();
+        let views = raw
+            .iter()
+            .map(|(n, s, b)| Ok((n.clone(), safetensors::tensor::TensorView::new(safetensors::Dtype::F32, s.clone(), b)?)))
+            .collect::<Result<Vec<_>>>()?;
+        let meta = [("vpr".to_string(), serde_json::to_string(&header)?)].into_iter().collect();
+        let st = safetensors::serialize(views, Some(meta))?;
+        let mut out = Vec::with_capacity(st.len() + 44);
+        out.extend_from_slice(MAGIC);
+        out.extend_from_slice(&FORMAT_VERSION.to_le_bytes());
+        out.extend_from_slice(&st);
+        let sum = Sha256::digest(&out);
+        out.extend_from_slice(&sum);
+        Ok(out)
+    }
+
+    /// Parse artefact bytes; every failure says what is wrong with the file.
+    pub fn from_bytes(bytes: &[u8]) -> Result<Model> {
+        if bytes.len() < 8 + 4 + 32 || &bytes[..8] != MAGIC {
+            if bytes.len() >= 8 && &bytes[..8] == MAGIC {
+                bail!("truncated model file ({} bytes)", bytes.len());
+            }
+            bail!("not a vpr model file (no VPRMODEL signature)");
+        }
+        let version = u32::from_le_bytes(bytes[8..12].try_into()?);
+        if version != FORMAT_VERSION {
+            bail!("model file format version {version}; this vpr reads version {FORMAT_VERSION} (retrain the model with this vpr)");
+        }
+        let (body, sum) = bytes.split_at(bytes.len() - 32);
+        if Sha256::digest(body).as_slice() != sum {
+            bail!("model file is corrupt or truncated (checksum mismatch)");
+        }
+        let st = safetensors::SafeTensors::deserialize(&body[12..]).context("model arrays")?;
+        let (_, meta) = safetensors::SafeTensors::read_metadata(&body[12..]).context("model header")?;
+        let json = meta.metadata().as_ref().and_then(|m| m.get("vpr")).ok_or_else(|| anyhow!("model header missing"))?;
+        let header: ModelHeader = serde_json::from_str(json).context("model header")?;
+        let get = |name: &str| -> Result<(Vec<usize>, Vec<f32>)> {
+            let t = st.tensor(name).with_context(|| format!("model lacks array {name}"))?;
+            Ok((t.shape().to_vec(), t.data().chunks_exact(4).map(|c| f32::from_le_bytes(c.try_into().unwrap())).collect()))
+        };
+        let pca = |name: &str| -> Result<Pca> {
+            let (whiten, whiten_eps) = *header.pcas.get(name).ok_or_else(|| anyhow!("model lacks PCA {name}"))?;
+            let (_, mean) = get(&format!("{name}.mean"))?;
+            let (cs, comp) = get(&format!("{name}.components"))?;
+            let (_, eig) = get(&format!("{name}.eigenvalues"))?;
+            Ok(Pca {
+                mean: Array1::from(mean),
+                components: Array2::from_shape_vec((cs[0], cs[1]), comp)?,
+                eigenvalues: Array1::from(eig),
+                whiten,
+                whiten_eps,
+            })
+        };
+        let spec = &header.spec;
+        let local_pca = match spec.local {
+            LocalTransform::Pca(_) => Some(pca("local_pca")?),
+            _ => None,
+        };
+        let codebook = if spec.needs_codebook() {
+            let (s, c) = get("codebook")?;
+            Some(Codebook::new(Array2::from_shape_vec((s[0], s[1]), c)?)?)
+        } else {
+            None
+        };
+        let idf = if spec.pooling == PoolingMethod::Bow {
+            Some(Idf { weights: get("idf")?.1, n_docs: header.training.reduction_samples })
+        } else {
+            None
+        };
+        let reduction = match spec.reduction {
+            Reduction::None => None,
+            Reduction::Pca { .. } => Some(ReductionModel::Pca(pca("reduction")?)),
+            Reduction::PatchPca { .. } => {
+                let PoolingMethod::Spvp { levels } = &spec.pooling else { bail!("patch PCA without SPVP") };
+                let cb = codebook.as_ref().ok_or_else(|| anyhow!("SPVP without codebook"))?;
+                let layout = PyramidLayout::new(levels, cb.k(), cb.dim())?;
+                let pcas = (0..layout.n_patches()).map(|i| pca(&format!("reduction.patch{i}"))).collect::<Result<Vec<_>>>()?;
+                Some(ReductionModel::Patch(SpvpPca::new(layout, SpvpProjection::PerPatch(pcas))?))
+            }
+        };
+        Ok(Model { header, local_pca, codebook, idf, reduction })
+    }
+
+    /// Write atomically.
+    pub fn save(&self, path: &Path) -> Result<()> {
+        vpr_data::write_atomic(path, &self.to_bytes()?).with_context(|| format!("{}: cannot write model", path.display()))
+    }
+
+    /// Read a model file; errors name the file.
+    pub fn load(path: &Path) -> Result<Model> {
+        let bytes = std::fs::read(path).with_context(|| format!("{}: cannot read model", path.display()))?;
+        Model::from_bytes(&bytes).with_context(|| format!("{}", path.display()))
+    }
+}
+
+/// Training settings besides the pipeline.
+#[derive(Debug, Clone)]
+pub struct TrainConfig {
+    pub seed: u64,
+    pub max_side: u32,
+    /// Local features sampled for the codebook (paper: 10M).
+    pub max_codebook_features: usize,
+    /// Local features sampled for the local PCA.
+    pub max_local_pca_features: usize,
+    pub kmeans_iters: usize,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        TrainConfig { seed: 0, max_side: 640, max_codebook_features: 10_000_000, max_local_pca_features: 1_000_000, kmeans_iters: 25 }
+    }
+}
+
+fn stack(feats: &[LocalFeatures]) -> Result<Array2<f32>> {
+    let d = feats.iter().map(|f| f.dim()).find(|&d| d > 0).ok_or_else(|| anyhow!("no local features to train on"))?;
+    let n: usize = feats.iter().map(|f| f.len()).sum();
+    let mut out = Array2::<f32>::zeros((n, d));
+    let mut r = 0;
+    for f in feats {
+        out.slice_mut(ndarray::s![r..r + f.len(), ..]).assign(&f.desc);
+        r += f.len();
+    }
+    Ok(out)
+}
+
+/// Train every learned part of `spec` from the local features of a training set (already extracted
+/// with [`extract_config`]). `progress(stage)` is called as each stage starts.
+pub fn train(
+    spec: &PipelineSpec,
+    feats: &[LocalFeatures],
+    backbone_weights_sha256: &str,
+    cfg: &TrainConfig,
+    mut summary: TrainingSummary,
+    mut progress: impl FnMut(&str),
+    on_kmeans_iter: impl FnMut(&crate::kmeans::IterationReport),
+) -> Result<Model> {
+    let start = std::time::Instant::now();
+    if feats.is_empty() {
+        bail!("no training images could be read");
+    }
+    summary.local_features = feats.iter().map(|f| f.len()).sum();
+    let mut local_pca = None;
+    let mut feats: Vec<LocalFeatures> = feats.to_vec();
+    if let LocalTransform::Pca(d) = spec.local {
+        progress("local PCA");
+        let mut all = stack(&feats)?;
+        l2_normalize_rows(&mut all);
+        let sample = sample_rows(all.view(), cfg.max_local_pca_features, cfg.seed);
+        if d > sample.ncols() {
+            bail!("local PCA to {d} dimensions, but the features have only {}", sample.ncols());
+        }
+        summary.local_pca_samples = sample.nrows();
+        let p = Pca::fit_with(sample.view(), &PcaConfig::new(d.min(sample.nrows()), false, cfg.seed))?;
+        feats = feats.iter().map(|f| apply_local(Some(&p), f)).collect::<Result<_>>()?;
+        local_pca = Some(p);
+    }
+    let mut codebook = None;
+    if spec.needs_codebook() {
+        progress("codebook (k-means)");
+        let all = stack(&feats)?;
+        let sample = sample_rows(all.view(), cfg.max_codebook_features, cfg.seed.wrapping_add(1));
+        if sample.nrows() < spec.k {
+            bail!("{} local features are too few for a {}-word codebook", sample.nrows(), spec.k);
+        }
+        summary.codebook_samples = sample.nrows();
+        let kc = KMeansConfig { max_iters: cfg.kmeans_iters, seed: cfg.seed, ..KMeansConfig::default() };
+        let (cb, inertia) = Codebook::train_with(sample.view(), spec.k, &kc, on_kmeans_iter)?;
+        summary.kmeans_inertia = inertia;
+        codebook = Some(cb);
+    }
+    let mut idf = None;
+    if spec.pooling == PoolingMethod::Bow {
+        let cb = codebook.as_ref().ok_or_else(|| anyhow!("BoW needs a codebook"))?;
+        let words: Vec<Vec<u32>> = feats.iter().map(|f| cb.assign(f.desc.view())).collect::<std::result::Result<_, PoolError>>()?;
+        idf = Some(Idf::fit(words.iter().map(|w| w.as_slice()), spec.k)?);
+    }
+    progress("pooling the training images");
+    let pooled: Vec<Vec<f32>> = {
+        use rayon::prelude::*;
+        feats.par_iter().map(|f| pool_one(spec, codebook.as_ref(), idf.as_ref(), f)).collect::<Result<_>>()?
+    };
+    let dim = pooled.first().map_or(0, Vec::len);
+    let mut reduction = None;
+    let mut output_dim = dim;
+    match spec.reduction {
+        Reduction::None => {}
+        Reduction::Pca { dim: want, whiten } | Reduction::PatchPca { dim: want, whiten } => {
+            progress("descriptor PCA");
+            let mut m = Array2::<f32>::zeros((pooled.len(), dim));
+            for (i, v) in pooled.iter().enumerate() {
+                m.row_mut(i).assign(&ndarray::ArrayView1::from(v));
+            }
+            summary.reduction_samples = m.nrows();
+            summary.reduction_dim_requested = want;
+            if let Reduction::PatchPca { .. } = spec.reduction {
+                let PoolingMethod::Spvp { levels } = &spec.pooling else { bail!("patch PCA applies to SPVP only") };
+                let cb = codebook.as_ref().ok_or_else(|| anyhow!("SPVP without codebook"))?;
+                let layout = PyramidLayout::new(levels, cb.k(), cb.dim())?;
+                // A patch's PCA can have at most as many components as it has non-empty samples.
+                let used = want.min(m.nrows()).min(layout.block_dim());
+                let sp = SpvpPca::fit_per_patch(m.view(), &layout, &PcaConfig::new(used, whiten, cfg.seed))?;
+                summary.reduction_dim_used = used;
+                output_dim = sp.output_dim();
+                reduction = Some(ReductionModel::Patch(sp));
+            } else {
+                // PCA on n vectors has at most n meaningful components; with fewer training images
+                // than the requested dimension the model keeps n and records it.
+                let used = want.min(m.nrows()).min(dim);
+                let p = Pca::fit_with(m.view(), &PcaConfig::new(used, whiten, cfg.seed))?;
+                summary.reduction_dim_used = used;
+                output_dim = p.dim_out();
+                reduction = Some(ReductionModel::Pca(p));
+            }
+        }
+    }
+    summary.seconds = start.elapsed().as_secs_f64();
+    let header = ModelHeader {
+        format_version: FORMAT_VERSION,
+        vpr_version: env!("CARGO_PKG_VERSION").into(),
+        pipeline: spec.to_string(),
+        spec: spec.clone(),
+        backbone_weights_sha256: backbone_weights_sha256.into(),
+        max_side: cfg.max_side,
+        seed: cfg.seed,
+        output_dim,
+        training: summary,
+        pcas: BTreeMap::new(),
+    };
+    let mut model = Model { header, local_pca, codebook, idf, reduction };
+    model.header.pcas = model.pcas().into_iter().map(|(n, p)| (n, (p.whiten, p.whiten_eps))).collect();
+    Ok(model)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::{Rng, SeedableRng};
+
+    /// Synthetic local features: 12 images of 60 features in 16-D, clustered, spread over the image.
+    fn features() -> Vec<LocalFeatures> {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+        (0..12)
+            .map(|img| {
+                let n = 60;
+                // Each image shows 3 of 5 clusters, so words are not in every image (IDF > 0).
+                let desc = Array2::from_shape_fn((n, 16), |(i, j)| (((i % 3) + img) % 5 == j % 5) as u8 as f32 + rng.random::<f32>() * 0.3);
+                let xy = Array2::from_shape_fn((n, 2), |(i, c)| if c == 0 { (i * 37 % 320) as f32 } else { (i * 53 % 240) as f32 });
+                let mut f = LocalFeatures::new(desc, xy, vec![1.0; n], (320, 240)).unwrap();
+                f.scale = vec![16.0; n];
+                f
+            })
+            .collect()
+    }
+
+    fn trained(spec: &str) -> Model {
+        let spec: PipelineSpec = spec.parse().unwrap();
+        let cfg = TrainConfig { kmeans_iters: 10, ..TrainConfig::default() };
+        train(&spec, &features(), "abc", &cfg, TrainingSummary::default(), |_| {}, |_| {}).unwrap()
+    }
+
+    #[test]
+    fn round_trip_keeps_descriptors() {
+        for spec in [
+            "effnet-lite0/s16/top1000/pca8 | spvp(1,2;k=8) | patch-pca-w(6)",
+            "effnet-lite0/s16/top1000/pca8 | vlad(k=8) | pca-w(10)",
+            "effnet-lite0/s16/all/raw | gem(p=3) | none",
+            "effnet-lite0/s16/all/raw | rmac(l=2) | none",
+            "effnet-lite0/s16/top1000/l2 | bow(k=8) | none",
+        ] {
+            let m = trained(spec);
+            let back = Model::from_bytes(&m.to_bytes().unwrap()).unwrap();
+            assert!(back.header == m.header, "{spec}: header changed in the round trip");
+            let f = &features()[3];
+            let (a, b) = (m.describe(f).unwrap(), back.describe(f).unwrap());
+            assert!(a == b, "{spec}: descriptors changed in the round trip");
+            assert_eq!(a.len(), m.header.output_dim, "{spec}");
+            let n2: f32 = a.iter().map(|v| v * v).sum();
+            assert!((n2 - 1.0).abs() < 1e-4, "{spec}: squared norm {n2}");
+        }
+        // With 12 training images a PCA to 10 keeps 10; patch PCA to 6 gives 5 patches x 6.
+        assert_eq!(trained("effnet-lite0/s16/top1000/pca8 | spvp(1,2;k=8) | patch-pca-w(6)").header.output_dim, 30);
+    }
+
+    #[test]
+    fn training_is_deterministic_for_a_seed() {
+        let a = trained("effnet-lite0/s16/top1000/pca8 | spvp(1,2;k=8) | pca(8)");
+        let b = trained("effnet-lite0/s16/top1000/pca8 | spvp(1,2;k=8) | pca(8)");
+        assert!(a.codebook.as_ref().unwrap().centroids == b.codebook.as_ref().unwrap().centroids, "codebooks differ");
+        assert!(a.header.training.kmeans_inertia == b.header.training.kmeans_inertia);
+        let f = &features()[0];
+        assert!(a.describe(f).unwrap() == b.describe(f).unwrap(), "descriptors differ");
+    }
+
+    #[test]
+    fn bad_model_files_are_clear_errors() {
+        let bytes = trained("effnet-lite0/s16/top1000/pca8 | vlad(k=8) | none").to_bytes().unwrap();
+        let err = |b: &[u8]| Model::from_bytes(b).unwrap_err().to_string();
+        let mut other = bytes.clone();
+        other[8..12].copy_from_slice(&7u32.to_le_bytes());
+        assert!(err(&other).contains("format version 7"), "{}", err(&other));
+        assert!(err(&bytes[..bytes.len() / 2]).contains("checksum"));
+        assert!(err(&bytes[..20]).contains("truncated"));
+        let mut flipped = bytes.clone();
+        flipped[100] ^= 1;
+        assert!(err(&flipped).contains("checksum"));
+        assert!(err(b"hello, this is not a model at all, really").contains("not a vpr model"));
+        let m = Model::from_bytes(&bytes).unwrap();
+        assert!(m.check_backbone("xfeat", "abc").unwrap_err().to_string().contains("trained on effnet-lite0"));
+        assert!(m.check_backbone("effnet-lite0", "xyz").unwrap_err().to_string().contains("differ"));
+        m.check_backbone("effnet-lite0", "abc").unwrap();
+    }
+}
