@@ -188,6 +188,9 @@ fn materialise(records: Vec<(String, TensorRef)>, storages: &Storages) -> Result
     Ok(out)
 }
 
+/// The first pickle of every legacy `torch.save` file.
+const LEGACY_MAGIC: u128 = 0x1950a86a20f9469cfc6c;
+
 fn next_pickle(bytes: &[u8], pos: &mut usize, what: &str) -> Result<Pickle> {
     let (p, used) = pickle::parse_prefix(&bytes[*pos..]).map_err(|e| anyhow!("{what}: {e}"))?;
     *pos += used;
@@ -200,8 +203,8 @@ fn next_pickle(bytes: &[u8], pos: &mut usize, what: &str) -> Result<Pickle> {
 pub fn read_legacy(bytes: &[u8]) -> Result<StateDict> {
     let mut pos = 0;
     let magic = next_pickle(bytes, &mut pos, "magic number").context("not a legacy PyTorch file")?;
-    if !matches!(magic.root, Value::Int(_)) {
-        bail!("not a legacy PyTorch file (no magic number)");
+    if magic.root != Value::BigInt(LEGACY_MAGIC.to_le_bytes()[..10].to_vec()) {
+        bail!("not a legacy PyTorch file (wrong magic number)");
     }
     next_pickle(bytes, &mut pos, "protocol version")?;
     next_pickle(bytes, &mut pos, "system info")?;

@@ -92,3 +92,29 @@ fn xfeat_top1024_keypoints_match_pytorch() {
         assert!((r.dot(&r) - 1.0).abs() < 1e-4);
     }
 }
+
+/// The Rust PyTorch reader on the original files (legacy pickle for the EfficientNets, zip for
+/// XFeat): verified hashes, and exactly the tensors of the converted weights.
+#[test]
+fn torch_reader_reads_the_original_weight_files() {
+    let home = store::default_home();
+    for src in &store::SOURCES {
+        let path = store::source_path(&home, src);
+        let bytes = std::fs::read(&path).unwrap_or_else(|e| panic!("{}: {e} (run `vpr models fetch`)", path.display()));
+        assert_eq!(store::sha256_hex(&bytes), src.sha256, "{}", path.display());
+        let sd = vpr_backbone::torch::read_file(&path).unwrap();
+        let converted = store::load_weights(&home, src.name).unwrap();
+        assert!(sd == converted, "{}: conversion differs from the stored weights", src.name);
+        let n: usize = sd.values().map(|t| t.numel()).sum();
+        println!("{}: {} tensors, {n} values", src.name, sd.len());
+        assert!(n > 1_000_000 || src.name == "xfeat" && n > 500_000);
+    }
+    // Truncated files are errors, not panics.
+    let src = &store::SOURCES[0];
+    let bytes = std::fs::read(store::source_path(&home, src)).unwrap();
+    let d = tempfile::tempdir().unwrap();
+    let cut = d.path().join("cut.pth");
+    std::fs::write(&cut, &bytes[..bytes.len() / 2]).unwrap();
+    let e = vpr_backbone::torch::read_file(&cut).unwrap_err();
+    assert!(format!("{e:#}").contains("cut.pth"), "{e:#}");
+}

@@ -6,5 +6,5 @@ pub mod image_io;
 pub mod npy;
 pub mod pickle;
 
-pub use atomic::write_atomic;
+pub use atomic::{write_atomic, write_atomic_unsynced};
 pub use image_io::{load_rgb, ImageError, ImageLimits};

@@ -169,8 +169,9 @@ mod tests {
     }
 }
 
-/// Write an `.npz` (a zip of `.npy` members, stored uncompressed as `numpy.savez` does) atomically.
-/// `members` are (name without `.npy`, serialised array from [`to_bytes`]).
+/// Write an `.npz` (a zip of `.npy` members, stored uncompressed as `numpy.savez` does) atomically
+/// but without fsync (see [`crate::atomic::write_atomic_unsynced`]): npz files hold per-image
+/// results that a re-run regenerates. `members` are (name without `.npy`, bytes from [`to_bytes`]).
 pub fn write_npz(path: &Path, members: &[(&str, Vec<u8>)]) -> io::Result<()> {
     let mut buf = std::io::Cursor::new(Vec::new());
     {
@@ -182,7 +183,7 @@ pub fn write_npz(path: &Path, members: &[(&str, Vec<u8>)]) -> io::Result<()> {
         }
         z.finish().map_err(io::Error::other)?;
     }
-    crate::write_atomic(path, buf.get_ref())
+    crate::write_atomic_unsynced(path, buf.get_ref())
 }
 
 /// Read one member of an `.npz`.

@@ -21,6 +21,9 @@ pub enum Value {
     Ref(usize),
     /// A `module name` pair from `GLOBAL`.
     Global(String, String),
+    /// An integer too wide for i64 (LONG1 of more than 8 bytes, such as PyTorch's magic number),
+    /// as its little-endian two's-complement bytes.
+    BigInt(Vec<u8>),
     /// A persistent id (`BINPERSID`): a reference to data outside the pickle, such as a PyTorch
     /// storage; resolving it is the caller's business.
     Persistent(Box<Value>),
@@ -212,7 +215,9 @@ impl Machine<'_> {
                     let n = self.u8()? as usize;
                     let b = self.take(n)?;
                     if n > 8 {
-                        return Err(format!("pickle integer of {n} bytes too large at byte {at}"));
+                        let big = Value::BigInt(b.to_vec());
+                        self.stack.push(big);
+                        continue;
                     }
                     let mut v: i64 = 0;
                     for (i, &x) in b.iter().enumerate() {
@@ -418,5 +423,8 @@ mod tests {
         assert!(parse(b"e.").is_err());
         // LONG1 negative value: -2 is 0x8a 0x01 0xfe.
         assert_eq!(parse(b"\x8a\x01\xfe.").unwrap().root, Value::Int(-2));
+        // PyTorch's legacy magic number 0x1950a86a20f9469cfc6c is a 10-byte LONG1.
+        let magic = b"\x80\x02\x8a\x0al\xfc\x9cF\xf9 j\xa8P\x19.";
+        assert_eq!(parse(magic).unwrap().root, Value::BigInt(0x1950a86a20f9469cfc6c_u128.to_le_bytes()[..10].to_vec()));
     }
 }

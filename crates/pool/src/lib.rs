@@ -10,6 +10,7 @@
 //!   SPVP, plus [`PoolingMethod`] to name them by string.
 //! * [`linalg`]: the symmetric eigensolver and blocked products behind them.
 
+pub mod bench;
 pub mod error;
 pub mod kmeans;
 pub mod linalg;

@@ -14,6 +14,39 @@ use vpr_backbone::{image_tensor, Backbone, Head, Kind, SessionOptions};
 pub enum BenchCmd {
     /// Backbone throughput at 640x480, batch 1 and 8, against bare ONNX Runtime.
     Backbone(BackboneArgs),
+    /// Time per Lloyd iteration of the codebook k-means (1M x 40-D, k = 256) beside FAISS.
+    Kmeans(KmeansArgs),
+    /// PCA fit beside numpy / scikit-learn on the same matrices.
+    Pca(PcaArgs),
+}
+
+#[derive(Args)]
+pub struct KmeansArgs {
+    #[arg(long, default_value_t = 1_000_000)]
+    points: usize,
+    #[arg(long, default_value_t = 40)]
+    dim: usize,
+    #[arg(long, default_value_t = 256)]
+    k: usize,
+    /// Lloyd iterations, both sides.
+    #[arg(long, default_value_t = 10)]
+    iters: usize,
+    /// Threads for both sides (0: one per core).
+    #[arg(long, default_value_t = 0)]
+    threads: usize,
+    /// Skip the FAISS side.
+    #[arg(long)]
+    no_faiss: bool,
+}
+
+#[derive(Args)]
+pub struct PcaArgs {
+    /// Threads for both sides (0: one per core).
+    #[arg(long, default_value_t = 0)]
+    threads: usize,
+    /// Skip the numpy / scikit-learn side.
+    #[arg(long)]
+    no_baselines: bool,
 }
 
 #[derive(Args)]
@@ -39,6 +72,24 @@ pub struct BackboneArgs {
 pub fn run(home: &Path, cmd: BenchCmd) -> Result<()> {
     match cmd {
         BenchCmd::Backbone(a) => backbone(home, a),
+        BenchCmd::Kmeans(a) => {
+            let cfg = vpr_pool::bench::KMeansBenchConfig {
+                n_points: a.points,
+                dim: a.dim,
+                k: a.k,
+                iters: a.iters,
+                threads: a.threads,
+                faiss: !a.no_faiss,
+                ..Default::default()
+            };
+            println!("{}", vpr_pool::bench::kmeans_bench(&cfg)?);
+            Ok(())
+        }
+        BenchCmd::Pca(a) => {
+            let cfg = vpr_pool::bench::PcaBenchConfig { threads: a.threads, baselines: !a.no_baselines, ..Default::default() };
+            println!("{}", vpr_pool::bench::pca_bench(&cfg)?);
+            Ok(())
+        }
     }
 }
 

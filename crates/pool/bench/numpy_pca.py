@@ -1,0 +1,120 @@
+#!/usr/bin/env python3
+"""numpy / scikit-learn PCA baselines for `vpr bench pca`.
+
+Usage: numpy_pca.py <x.npy> <n_components> [methods] [seed] [n_eig]
+
+methods is a comma-separated subset of
+  numpy          float64 covariance (n > d) or Gram matrix (n <= d) + np.linalg.eigh
+  sklearn_full   sklearn.decomposition.PCA(svd_solver='full')
+  sklearn_rand   sklearn.decomposition.PCA(svd_solver='randomized', random_state=seed)
+(default: all three). Prints one JSON object on stdout:
+
+  {"ok": true, "numpy": "2.x", "sklearn": "1.x" | null, "blas": "...",
+   "n": ..., "d": ..., "results": [{"method": ..., "fit_s": ..., "eigenvalues": [...]}
+                                   | {"method": ..., "skipped": "why"}]}
+
+"eigenvalues" are the variances along the top `n_eig` components
+(denominator n - 1, like sklearn's explained_variance_ and vpr's
+Pca::eigenvalues). Without numpy it prints {"ok": false, "error": ...} and
+exits 0 so the caller can say so.
+"""
+import json
+import sys
+import time
+
+
+def blas_info(np):
+    """Which BLAS numpy uses, cheaply: threadpoolctl if installed, else
+    numpy's build configuration (numpy >= 1.25 can return it as a dict)."""
+    try:
+        from threadpoolctl import threadpool_info
+
+        libs = [i for i in threadpool_info() if i.get("user_api") == "blas"]
+        if libs:
+            # numpy's own BLAS first when several are loaded (scipy brings one too).
+            libs.sort(key=lambda i: "numpy" not in (i.get("filepath") or ""))
+            i = libs[0]
+            return "{} {} ({}, {} threads)".format(
+                i.get("internal_api"), i.get("version"), i.get("architecture"), i.get("num_threads")
+            )
+    except Exception:
+        pass
+    try:
+        cfg = np.show_config(mode="dicts")
+        blas = cfg["Build Dependencies"]["blas"]
+        return "{} {} (build config)".format(blas.get("name"), blas.get("version"))
+    except Exception:
+        return "unknown"
+
+
+def main():
+    if len(sys.argv) < 3:
+        print(__doc__, file=sys.stderr)
+        return 2
+    path, k = sys.argv[1], int(sys.argv[2])
+    methods = sys.argv[3].split(",") if len(sys.argv) > 3 and sys.argv[3] else ["numpy", "sklearn_full", "sklearn_rand"]
+    seed = int(sys.argv[4]) if len(sys.argv) > 4 else 0
+    n_eig = int(sys.argv[5]) if len(sys.argv) > 5 else 10
+    try:
+        import numpy as np
+    except Exception as e:
+        print(json.dumps({"ok": False, "error": f"cannot import numpy: {e}"}))
+        return 0
+    try:
+        import sklearn
+        from sklearn.decomposition import PCA
+
+        sk_version = sklearn.__version__
+    except Exception:
+        PCA, sk_version = None, None
+
+    # Importing sklearn loads scipy's BLAS as well; report after imports.
+    x = np.ascontiguousarray(np.load(path), dtype=np.float32)
+    n, d = x.shape
+    blas = blas_info(np)
+    results = []
+    for m in methods:
+        if m == "numpy":
+            t0 = time.perf_counter()
+            xc = x.astype(np.float64)
+            xc -= xc.mean(axis=0)
+            if n > d:
+                cov = xc.T @ xc
+                w, v = np.linalg.eigh(cov)
+                w = w[::-1][:k]
+                comps = v[:, ::-1][:, :k].T
+            else:
+                gram = xc @ xc.T
+                w, v = np.linalg.eigh(gram)
+                w = w[::-1][:k]
+                comps = (xc.T @ v[:, ::-1][:, :k]) / np.sqrt(np.maximum(w, 1e-300))
+                comps = comps.T
+            w = w / max(n - 1, 1)
+            fit_s = time.perf_counter() - t0
+            del xc, comps
+            results.append({"method": "numpy", "fit_s": fit_s, "eigenvalues": [float(a) for a in w[:n_eig]]})
+        elif m in ("sklearn_full", "sklearn_rand"):
+            if PCA is None:
+                results.append({"method": m, "skipped": "scikit-learn not installed"})
+                continue
+            solver = "full" if m == "sklearn_full" else "randomized"
+            p = PCA(n_components=k, svd_solver=solver, random_state=seed)
+            t0 = time.perf_counter()
+            p.fit(x)
+            fit_s = time.perf_counter() - t0
+            ev = [float(a) for a in p.explained_variance_[:n_eig]]
+            route = "svd_solver=full"
+            if solver == "randomized":
+                # What iterated_power='auto' resolves to (sklearn's rule).
+                q = p.iterated_power if p.iterated_power != "auto" else (7 if k < 0.1 * min(n, d) else 4)
+                route = "svd_solver=randomized l={} q={}".format(k + p.n_oversamples, q)
+            results.append({"method": m, "fit_s": fit_s, "eigenvalues": ev, "route": route})
+        else:
+            results.append({"method": m, "skipped": "unknown method"})
+    print(json.dumps({"ok": True, "numpy": np.__version__, "sklearn": sk_version, "blas": blas,
+                      "n": int(n), "d": int(d), "results": results}))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
