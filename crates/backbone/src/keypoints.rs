@@ -33,13 +33,22 @@ impl Default for KeypointConfig {
 pub fn heatmap(logits: ArrayView3<f32>) -> Array2<f32> {
     let (c, h, w) = logits.dim();
     assert_eq!(c, 65, "XFeat keypoint logits have 65 channels");
+    // Channel-last copy: each cell's 65 logits become contiguous (the map is channel-first).
+    let cells = logits.permuted_axes([1, 2, 0]).as_standard_layout().into_owned();
+    let cells = cells.as_slice().expect("standard layout");
     let mut out = Array2::<f32>::zeros((h * 8, w * 8));
+    let mut e = [0f32; 65];
     for y in 0..h {
         for x in 0..w {
-            let max = (0..65).map(|k| logits[[k, y, x]]).fold(f32::NEG_INFINITY, f32::max);
-            let sum: f32 = (0..65).map(|k| (logits[[k, y, x]] - max).exp()).sum();
-            for k in 0..64 {
-                out[[y * 8 + k / 8, x * 8 + k % 8]] = (logits[[k, y, x]] - max).exp() / sum;
+            let l = &cells[(y * w + x) * 65..(y * w + x + 1) * 65];
+            let max = l.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+            let mut sum = 0.0;
+            for (ei, &li) in e.iter_mut().zip(l) {
+                *ei = (li - max).exp();
+                sum += *ei;
+            }
+            for (k, ek) in e.iter().take(64).enumerate() {
+                out[[y * 8 + k / 8, x * 8 + k % 8]] = ek / sum;
             }
         }
     }
@@ -108,8 +117,8 @@ fn cubic_weights(t: f32) -> [f32; 4] {
     [c2(t + 1.0), c1(t), c1(1.0 - t), c2(2.0 - t)]
 }
 
-fn bicubic_all(map: ArrayView3<f32>, sx: f32, sy: f32, out: &mut [f32]) {
-    let (c, h, w) = map.dim();
+/// Bicubic sample of every channel at (sx, sy) from a channel-last (H, W, C) map, zero outside.
+fn bicubic_all(map: &[f32], (h, w, c): (usize, usize, usize), sx: f32, sy: f32, out: &mut [f32]) {
     let (x0, y0) = (sx.floor(), sy.floor());
     let (wx, wy) = (cubic_weights(sx - x0), cubic_weights(sy - y0));
     out.iter_mut().for_each(|v| *v = 0.0);
@@ -124,8 +133,9 @@ fn bicubic_all(map: ArrayView3<f32>, sx: f32, sy: f32, out: &mut [f32]) {
                 continue;
             }
             let wgt = wyj * wxi;
-            for (k, o) in out.iter_mut().enumerate().take(c) {
-                *o += wgt * map[[k, yy as usize, xx as usize]];
+            let at = (yy as usize * w + xx as usize) * c;
+            for (o, v) in out.iter_mut().zip(&map[at..at + c]) {
+                *o += wgt * v;
             }
         }
     }
@@ -158,15 +168,13 @@ pub fn detect_and_compute(
     scored.sort_by(|a, b| b.0.partial_cmp(&a.0).unwrap_or(std::cmp::Ordering::Equal));
     scored.truncate(cfg.top_k);
 
-    // L2-normalise the dense map first (as XFeat does), then sample and normalise again.
-    let mut norm_feats = feats.to_owned();
-    for y in 0..h8 {
-        for x in 0..w8 {
-            let n = (0..dim).map(|k| feats[[k, y, x]].powi(2)).sum::<f32>().sqrt().max(1e-12);
-            for k in 0..dim {
-                norm_feats[[k, y, x]] /= n;
-            }
-        }
+    // L2-normalise the dense map first (as XFeat does), channel-last so each location's
+    // descriptor is contiguous for the sampling below; then sample and normalise again.
+    let mut hwc = feats.permuted_axes([1, 2, 0]).as_standard_layout().into_owned();
+    let hwc = hwc.as_slice_mut().expect("standard layout");
+    for v in hwc.chunks_mut(dim) {
+        let n = v.iter().map(|x| x * x).sum::<f32>().sqrt().max(1e-12);
+        v.iter_mut().for_each(|x| *x /= n);
     }
     let n = scored.len();
     let mut xy = Array2::<f32>::zeros((n, 2));
@@ -177,7 +185,7 @@ pub fn detect_and_compute(
         xy[[i, 0]] = x as f32;
         xy[[i, 1]] = y as f32;
         scores.push(s);
-        bicubic_all(norm_feats.view(), source_coord(x as f32, full_w, w8), source_coord(y as f32, full_h, h8), &mut buf);
+        bicubic_all(hwc, (h8, w8, dim), source_coord(x as f32, full_w, w8), source_coord(y as f32, full_h, h8), &mut buf);
         let nrm = buf.iter().map(|v| v * v).sum::<f32>().sqrt().max(1e-12);
         for k in 0..dim {
             desc[[i, k]] = buf[k] / nrm;
