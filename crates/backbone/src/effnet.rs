@@ -10,8 +10,8 @@
 //! TensorFlow's dynamic SAME padding on any input whose sides are multiples of 32.
 
 use crate::onnx::{fold_batch_norm, Attr, Dim, GraphBuilder};
-use crate::torch::{StateDict, Tensor};
-use anyhow::{anyhow, Result};
+use crate::torch::{tensor as get, StateDict};
+use anyhow::Result;
 
 /// One EfficientNet-Lite size.
 #[derive(Clone, Copy, Debug)]
@@ -82,10 +82,6 @@ impl Outputs {
     pub const ALL: Outputs = Outputs { s8: true, s16: true, s32: true, logits: true };
     pub const LOGITS: Outputs = Outputs { s8: false, s16: false, s32: false, logits: true };
     pub const S16: Outputs = Outputs { s8: false, s16: true, s32: false, logits: false };
-}
-
-fn get<'a>(w: &'a StateDict, key: &str) -> Result<&'a Tensor> {
-    w.get(key).ok_or_else(|| anyhow!("weights lack tensor {key}"))
 }
 
 struct Builder<'a> {

@@ -29,6 +29,11 @@ impl Tensor {
 /// Named tensors, as in a PyTorch `state_dict`.
 pub type StateDict = BTreeMap<String, Tensor>;
 
+/// The tensor `key` of a state dict; the error names the missing key.
+pub fn tensor<'a>(w: &'a StateDict, key: &str) -> Result<&'a Tensor> {
+    w.get(key).ok_or_else(|| anyhow!("weights lack tensor {key}"))
+}
+
 /// A storage named by a persistent id: (dtype name such as `FloatStorage`, key, element count).
 struct StorageRef {
     dtype: String,

@@ -6,14 +6,10 @@
 //! The sparse keypoint extraction on top of these maps lives in [`crate::keypoints`].
 
 use crate::onnx::{fold_batch_norm, Attr, Dim, GraphBuilder};
-use crate::torch::{StateDict, Tensor};
-use anyhow::{anyhow, Result};
+use crate::torch::{tensor as get, StateDict};
+use anyhow::Result;
 
 const BN_EPS: f32 = 1e-5;
-
-fn get<'a>(w: &'a StateDict, key: &str) -> Result<&'a Tensor> {
-    w.get(key).ok_or_else(|| anyhow!("XFeat weights lack tensor {key}"))
-}
 
 struct Builder<'a> {
     g: GraphBuilder,
