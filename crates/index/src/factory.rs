@@ -49,7 +49,7 @@ impl IndexSpec {
     pub fn check_dim(&self, d: usize) -> Result<()> {
         for (what, m) in [("OPQ", self.opq), ("PQ", self.pq_m())] {
             if let Some(m) = m {
-                if d % m != 0 {
+                if !d.is_multiple_of(m) {
                     bail!("{self}: {what}{m} needs a dimension divisible by {m}, got {d}");
                 }
             }

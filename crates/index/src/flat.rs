@@ -79,11 +79,7 @@ impl FlatIndex {
     }
 
     pub fn len(&self) -> usize {
-        if self.d == 0 {
-            0
-        } else {
-            self.storage.len() / self.d
-        }
+        self.storage.len().checked_div(self.d).unwrap_or(0)
     }
 
     pub fn is_empty(&self) -> bool {
@@ -151,7 +147,7 @@ impl FlatIndex {
     pub fn search(&self, queries: &[f32], k: usize) -> Vec<Vec<Hit>> {
         let d = self.d;
         assert_eq!(queries.len() % d.max(1), 0, "query data is not a multiple of the dimension");
-        let nq = if d == 0 { 0 } else { queries.len() / d };
+        let nq = queries.len().checked_div(d).unwrap_or(0);
         let n = self.len();
         if nq == 0 {
             return Vec::new();

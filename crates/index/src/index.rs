@@ -69,7 +69,7 @@ impl Index {
     /// Trains the quantisers (if any) on row-major `train` (n x d); the result holds no vectors.
     pub fn train(spec: IndexSpec, train: &[f32], d: usize, metric: Metric, seed: u64) -> Result<Index> {
         ensure!(d > 0, "cannot index 0-dimensional vectors");
-        ensure!(train.len() % d == 0, "training data is not a multiple of the dimension {d}");
+        ensure!(train.len().is_multiple_of(d), "training data is not a multiple of the dimension {d}");
         spec.check_dim(d)?;
         let opq = match spec.opq {
             Some(m) => Some(Opq::train(train, d, m, seed ^ 0x0b0e, 6).context("training OPQ")?),

@@ -35,7 +35,7 @@ impl KMeans {
 
     /// Trains on row-major `data` (n x d) and returns k x d centroids.
     pub fn train(&self, data: &[f32], d: usize) -> Result<Vec<f32>> {
-        ensure!(d > 0 && data.len() % d == 0, "k-means data is not a multiple of the dimension {d}");
+        ensure!(d > 0 && data.len().is_multiple_of(d), "k-means data is not a multiple of the dimension {d}");
         let n = data.len() / d;
         let k = self.k;
         ensure!(k > 0, "k-means needs k >= 1");
@@ -180,8 +180,8 @@ mod tests {
         let mut rng = ChaCha8Rng::seed_from_u64(1);
         let mut data = Vec::new();
         for i in 0..400 {
-            for t in 0..d {
-                data.push(centres[i % 4][t] + rng.random_range(-0.1f32..0.1));
+            for &c in &centres[i % 4] {
+                data.push(c + rng.random_range(-0.1f32..0.1));
             }
         }
         let km = KMeans::new(4, 9);

@@ -33,7 +33,7 @@ pub struct ProductQuantizer {
 impl ProductQuantizer {
     /// Trains the M codebooks (in parallel) on row-major `data` (n x d).
     pub fn train(data: &[f32], d: usize, m: usize, seed: u64, iters: usize) -> Result<Self> {
-        ensure!(m > 0 && d % m == 0, "PQ{m}: dimension {d} is not a multiple of {m}");
+        ensure!(m > 0 && d.is_multiple_of(m), "PQ{m}: dimension {d} is not a multiple of {m}");
         let n = data.len() / d;
         ensure!(n >= KSUB, "PQ training needs at least {KSUB} vectors, got {n}");
         let dsub = d / m;

@@ -120,7 +120,7 @@ impl SegFile {
 
     fn typed<T: Plain>(&self) -> Result<&[T]> {
         let p = self.payload();
-        ensure!(p.len() % std::mem::size_of::<T>() == 0, "{}: payload length {} is not a multiple of {}", self.path.display(), p.len(), std::mem::size_of::<T>());
+        ensure!(p.len().is_multiple_of(std::mem::size_of::<T>()), "{}: payload length {} is not a multiple of {}", self.path.display(), p.len(), std::mem::size_of::<T>());
         // SAFETY: T is a plain number type (every bit pattern valid); align_to only yields the
         // aligned middle, and we require the prefix and suffix to be empty.
         let (pre, mid, post) = unsafe { p.align_to::<T>() };
