@@ -4,6 +4,7 @@
 
 pub mod distance;
 pub mod error;
+pub mod estimate;
 pub mod index;
 pub mod position;
 pub mod radius;
@@ -11,6 +12,7 @@ pub mod utm;
 
 pub use distance::{haversine, haversine_with_radius, EARTH_MEAN_RADIUS_M};
 pub use error::GeoError;
+pub use estimate::{estimate_position, Candidate, Estimate, EstimateConfig};
 pub use index::GridIndex;
 pub use position::Position;
 pub use radius::{within_radius, RadiusSearch};
