@@ -54,6 +54,9 @@ pub struct ItemMeta {
     /// Camera heading in degrees.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub heading: Option<f64>,
+    /// Frame number, for sequence databases (a traverse without GPS).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub frame: Option<i64>,
 }
 
 /// The model artefact that produced the descriptors: an opaque JSON record and its sha256.
@@ -403,7 +406,7 @@ mod tests {
     fn batch(start: usize, n: usize, d: usize) -> (Array2<f32>, Vec<ItemMeta>) {
         let v = Array2::from_shape_fn((n, d), |(i, t)| ((start + i) * 31 + t * 7) as f32 % 13.0 - 6.0);
         let items = (start..start + n)
-            .map(|i| ItemMeta { id: format!("p{i}"), path: format!("img/{i}.jpg"), lat: Some(36.3 + i as f64 * 1e-4), lon: Some(127.4), heading: Some(45.0 * (i % 8) as f64) })
+            .map(|i| ItemMeta { id: format!("p{i}"), path: format!("img/{i}.jpg"), lat: Some(36.3 + i as f64 * 1e-4), lon: Some(127.4), heading: Some(45.0 * (i % 8) as f64), frame: None })
             .collect();
         (v, items)
     }

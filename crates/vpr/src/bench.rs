@@ -18,6 +18,10 @@ pub enum BenchCmd {
     Kmeans(KmeansArgs),
     /// PCA fit beside numpy / scikit-learn on the same matrices.
     Pca(PcaArgs),
+    /// Index build time, bytes per vector, QPS and recall of exact and IVF-PQ search beside FAISS.
+    Search(crate::bench_search::SearchArgs),
+    /// One photo from file to ranked places (decode, CNN, pooling, search), per stage.
+    Query(crate::bench_search::QueryArgs),
 }
 
 #[derive(Args)]
@@ -72,6 +76,8 @@ pub struct BackboneArgs {
 pub fn run(home: &Path, cmd: BenchCmd) -> Result<()> {
     match cmd {
         BenchCmd::Backbone(a) => backbone(home, a),
+        BenchCmd::Search(a) => crate::bench_search::search(a),
+        BenchCmd::Query(a) => crate::bench_search::query(home, a),
         BenchCmd::Kmeans(a) => {
             let cfg = vpr_pool::bench::KMeansBenchConfig {
                 n_points: a.points,
@@ -93,7 +99,7 @@ pub fn run(home: &Path, cmd: BenchCmd) -> Result<()> {
     }
 }
 
-fn median(mut v: Vec<f64>) -> f64 {
+pub fn median(mut v: Vec<f64>) -> f64 {
     v.sort_by(|a, b| a.total_cmp(b));
     let n = v.len();
     if n % 2 == 1 {

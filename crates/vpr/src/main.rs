@@ -1,11 +1,14 @@
 //! `vpr`: visual place recognition from the command line.
 
 mod bench;
+mod bench_search;
 mod classify;
 mod demo;
 mod features;
+mod index_cmd;
 mod inputs;
 mod models;
+mod query;
 mod train;
 
 use anyhow::Result;
@@ -44,6 +47,13 @@ enum Cmd {
     Demo(demo::DemoArgs),
     /// Local features of images, written as .npz (descriptors, xy, scale, score) per image.
     Features(features::FeaturesArgs),
+    /// Build, extend and inspect an index of database images.
+    Index {
+        #[command(subcommand)]
+        cmd: index_cmd::IndexCmd,
+    },
+    /// Where were these photos taken? Top-N database images and a position estimate.
+    Query(query::QueryArgs),
 }
 
 fn main() {
@@ -57,6 +67,8 @@ fn main() {
         Cmd::Demo(a) => demo::run(&home, a),
         Cmd::Classify(a) => classify::run(&home, a),
         Cmd::Features(a) => features::run(&home, a),
+        Cmd::Index { cmd } => index_cmd::run(&home, cmd),
+        Cmd::Query(a) => query::run(&home, a),
     };
     if let Err(e) = r {
         eprintln!("error: {e:#}");

@@ -1,0 +1,191 @@
+//! Filling an index directory from images: describe, commit in batches, train the search
+//! structure.
+//!
+//! A city takes hours to describe, so the build is resumable at batch granularity: every
+//! `commit_every` images become one committed segment (see [`vpr_index::store`]); images whose id
+//! or path is already committed are skipped *before* the CNN runs, so a resumed build only pays
+//! for what it has not done. An image that cannot be read is reported and left out (and retried
+//! by the next run, which reports it again if it is still broken).
+
+use crate::artefact;
+use anyhow::{bail, Context, Result};
+use ndarray::Array2;
+use std::path::{Path, PathBuf};
+use vpr_backbone::local::LocalFeatures;
+use vpr_backbone::{pipeline::extract_images, Backbone, Head, Kind, SessionOptions};
+use vpr_index::{IndexSpec, IndexWriter, ItemMeta, Metric};
+
+/// One database image and what is known about where it was taken.
+#[derive(Clone, Debug, PartialEq)]
+pub struct DbImage {
+    /// Stable id (unique in the index), e.g. the path relative to the dataset root.
+    pub id: String,
+    pub path: PathBuf,
+    pub lat: Option<f64>,
+    pub lon: Option<f64>,
+    pub heading: Option<f64>,
+    pub frame: Option<i64>,
+}
+
+#[derive(Clone, Debug)]
+pub struct BuildOptions {
+    /// Search structure for a new index (factory string: `Flat`, `IVF1024,PQ64+R`, ...).
+    pub factory: String,
+    /// Images per committed segment: what an interruption can lose.
+    pub commit_every: usize,
+    /// Images per network call.
+    pub batch: usize,
+    pub threads: usize,
+    /// Seed of the search structure's training (k-means, PQ).
+    pub seed: u64,
+    /// Train the factory's structure after adding (ignored for `Flat`/`FlatF16`, which need none).
+    pub train: bool,
+    /// Train again even if the index already has a trained structure.
+    pub retrain: bool,
+}
+
+impl Default for BuildOptions {
+    fn default() -> Self {
+        BuildOptions { factory: "Flat".into(), commit_every: 256, batch: 8, threads: 2, seed: 1, train: true, retrain: false }
+    }
+}
+
+/// Progress events for a progress bar.
+#[derive(Clone, Debug)]
+pub enum BuildProgress {
+    /// `todo` of `total` images still need describing.
+    Start { total: usize, todo: usize },
+    /// One more image handled (described or failed).
+    Image,
+    /// A batch was committed; the index now holds `len` items.
+    Committed { len: usize },
+    /// Training the search structure on `len` vectors.
+    Training { len: usize },
+}
+
+#[derive(Clone, Debug, Default)]
+pub struct BuildReport {
+    pub total: usize,
+    /// Committed by an earlier run (or listed twice).
+    pub already: usize,
+    pub added: usize,
+    pub failed: Vec<(PathBuf, String)>,
+    pub len: usize,
+    pub trained: bool,
+}
+
+/// True for factories whose search structure needs training (anything beyond a flat scan).
+pub fn needs_training(factory: &str) -> Result<bool> {
+    let spec: IndexSpec = factory.parse()?;
+    Ok(spec.ivf.is_some() || spec.opq.is_some() || spec.pq_m().is_some())
+}
+
+/// Adds `images` to the index in `dir`, creating it with `model` if it does not exist yet. With
+/// an existing index, `model` may be omitted; if given it must be byte-identical to the index's.
+pub fn add_images(
+    home: &Path,
+    dir: &Path,
+    model: Option<&Path>,
+    images: &[DbImage],
+    opts: &BuildOptions,
+    mut progress: impl FnMut(BuildProgress),
+) -> Result<BuildReport> {
+    let meta_path = dir.join(vpr_index::store::META_FILE);
+    let mut writer = if meta_path.exists() {
+        let w = IndexWriter::open(dir)?;
+        if let Some(m) = model {
+            let (parsed, bytes) = artefact::read_model(m)?;
+            let rec = artefact::record(&parsed, &bytes);
+            if rec.sha256 != w.meta().model.sha256 {
+                bail!(
+                    "{}: this index was built with another model ({} in {}); add images with that model or build a new index",
+                    m.display(),
+                    w.meta().model.sha256,
+                    artefact::model_path(dir).display()
+                );
+            }
+        }
+        w
+    } else {
+        let Some(m) = model else { bail!("{}: no index here yet; give the model to build one with", dir.display()) };
+        let (parsed, bytes) = artefact::read_model(m)?;
+        let rec = artefact::record(&parsed, &bytes);
+        artefact::install(dir, &bytes)?;
+        IndexWriter::open_or_create(dir, &opts.factory, Metric::InnerProduct, parsed.header.output_dim, rec)?
+    };
+    let model = artefact::load(dir, &writer.meta().model)?;
+    let factory = writer.meta().factory.clone();
+
+    let mut report = BuildReport { total: images.len(), ..Default::default() };
+    let mut seen = std::collections::HashSet::new();
+    let todo: Vec<&DbImage> = images
+        .iter()
+        .filter(|im| {
+            let item = item_meta(im);
+            let fresh = !writer.is_committed(&item) && seen.insert(im.id.clone());
+            if !fresh {
+                report.already += 1;
+            }
+            fresh
+        })
+        .collect();
+    progress(BuildProgress::Start { total: images.len(), todo: todo.len() });
+
+    if !todo.is_empty() {
+        let kind = Kind::parse(&model.header.spec.backbone)?;
+        let mut net = Backbone::load(home, kind, Head::LocalFeatures, SessionOptions { threads: opts.threads })?;
+        model.check_backbone(kind.name(), &net.weights_sha256).with_context(|| artefact::model_path(dir).display().to_string())?;
+        let cfg = model.extract_config();
+        let limits = vpr_data::ImageLimits::default();
+        for chunk in todo.chunks(opts.commit_every.max(1)) {
+            let paths: Vec<PathBuf> = chunk.iter().map(|im| im.path.clone()).collect();
+            let mut feats: Vec<(usize, LocalFeatures)> = Vec::with_capacity(chunk.len());
+            extract_images(&mut net, &paths, cfg, opts.batch, limits, |i, r| {
+                progress(BuildProgress::Image);
+                match r {
+                    Ok(f) => feats.push((i, f)),
+                    Err(e) => report.failed.push((paths[i].clone(), e)),
+                }
+                Ok(())
+            })?;
+            let d = model.header.output_dim;
+            let mut data = Vec::with_capacity(feats.len() * d);
+            let mut items = Vec::with_capacity(feats.len());
+            for (i, f) in &feats {
+                match model.describe(f) {
+                    Ok(v) => {
+                        data.extend_from_slice(&v);
+                        items.push(item_meta(chunk[*i]));
+                    }
+                    Err(e) => report.failed.push((paths[*i].clone(), format!("{e:#}"))),
+                }
+            }
+            let vectors = Array2::from_shape_vec((items.len(), d), data)?;
+            let r = writer.add(vectors.view(), &items)?;
+            report.added += r.added;
+            report.already += r.skipped;
+            progress(BuildProgress::Committed { len: writer.len() });
+        }
+    }
+    report.len = writer.len();
+    // An already trained structure takes later images into its lists on load (`IndexReader::index`);
+    // retraining is only asked for explicitly, as it changes the quantisers.
+    let untrained = writer.meta().trained.is_none();
+    if opts.train && needs_training(&factory)? && report.len > 0 && (untrained || opts.retrain) {
+        progress(BuildProgress::Training { len: report.len });
+        writer.build_index(opts.seed).with_context(|| format!("training {factory} on {} vectors", report.len))?;
+        report.trained = true;
+    }
+    Ok(report)
+}
+
+fn item_meta(im: &DbImage) -> ItemMeta {
+    ItemMeta {
+        id: im.id.clone(),
+        path: im.path.to_string_lossy().into_owned(),
+        lat: im.lat,
+        lon: im.lon,
+        heading: im.heading,
+        frame: im.frame,
+    }
+}

@@ -1,0 +1,251 @@
+//! [`Locator`]: a photo in, ranked places and a position estimate out.
+//!
+//! One Locator is opened per index and shared: the model, the search structure and the item
+//! metadata are loaded once; the network sessions form a small pool (one ONNX Runtime session
+//! runs one batch at a time), so `locate_*` take `&self` and can be called from many threads —
+//! up to `workers` run their CNN at once, the rest wait for a free session.
+
+use crate::artefact;
+use anyhow::{bail, Context, Result};
+use serde::Serialize;
+use std::path::{Path, PathBuf};
+use std::sync::{Condvar, Mutex};
+use std::time::Instant;
+use vpr_backbone::local::{extract_batch, prepare, ExtractConfig};
+use vpr_backbone::{Backbone, Head, Kind, SessionOptions};
+use vpr_geo::estimate::{estimate_position, Candidate, Estimate, EstimateConfig};
+use vpr_index::{Index, IndexReader, ItemMeta, SearchParams};
+use vpr_pool::model::Model;
+
+#[derive(Clone, Debug)]
+pub struct LocatorOptions {
+    /// ONNX Runtime threads per session.
+    pub threads: usize,
+    /// Network sessions: how many images can be in the CNN at once.
+    pub workers: usize,
+    /// Inverted lists scanned per query (IVF indexes).
+    pub nprobe: usize,
+    /// Shortlist re-ranked exactly (`+R` indexes).
+    pub rerank: usize,
+    /// Matches the position estimate draws on.
+    pub estimate: EstimateConfig,
+    /// Decode limits for query images.
+    pub limits: vpr_data::ImageLimits,
+}
+
+impl Default for LocatorOptions {
+    fn default() -> Self {
+        let cores = std::thread::available_parallelism().map_or(2, |n| n.get());
+        LocatorOptions {
+            threads: cores,
+            workers: 1,
+            nprobe: 32,
+            rerank: 100,
+            estimate: EstimateConfig::default(),
+            limits: vpr_data::ImageLimits::default(),
+        }
+    }
+}
+
+/// One retrieved database image.
+#[derive(Clone, Debug, Serialize)]
+pub struct Match {
+    /// 1-based rank.
+    pub rank: usize,
+    /// Position of the item in the index (stable: items are only appended).
+    pub ordinal: usize,
+    pub id: String,
+    pub path: String,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub lat: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub lon: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub heading_deg: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub frame: Option<i64>,
+    /// Similarity to the query (inner product of L2-normalised descriptors; higher is better).
+    pub score: f32,
+}
+
+/// Milliseconds per stage of one query.
+#[derive(Clone, Copy, Debug, Default, Serialize)]
+pub struct Timings {
+    pub decode_ms: f64,
+    /// Resize + CNN + local feature selection (includes waiting for a free session).
+    pub features_ms: f64,
+    /// Local PCA, pooling and reduction to the global descriptor.
+    pub pool_ms: f64,
+    pub search_ms: f64,
+    pub total_ms: f64,
+}
+
+#[derive(Clone, Debug, Serialize)]
+pub struct Located {
+    pub matches: Vec<Match>,
+    /// None when no match carries a geographic position.
+    pub estimate: Option<Estimate>,
+    pub timings: Timings,
+}
+
+/// A checkout pool of network sessions.
+struct SessionPool {
+    free: Mutex<Vec<Backbone>>,
+    ready: Condvar,
+}
+
+impl SessionPool {
+    fn with<T>(&self, f: impl FnOnce(&mut Backbone) -> T) -> T {
+        let mut net = {
+            let mut free = self.free.lock().unwrap_or_else(|p| p.into_inner());
+            loop {
+                if let Some(n) = free.pop() {
+                    break n;
+                }
+                free = self.ready.wait(free).unwrap_or_else(|p| p.into_inner());
+            }
+        };
+        let out = f(&mut net);
+        self.free.lock().unwrap_or_else(|p| p.into_inner()).push(net);
+        self.ready.notify_one();
+        out
+    }
+}
+
+pub struct Locator {
+    dir: PathBuf,
+    model: Model,
+    cfg: ExtractConfig,
+    sessions: SessionPool,
+    index: Index,
+    items: Vec<ItemMeta>,
+    opts: LocatorOptions,
+}
+
+impl Locator {
+    /// Opens the index in `index_dir` (verifying every file's checksum and the model's sha256)
+    /// and loads `opts.workers` network sessions from `home`.
+    pub fn open(home: &Path, index_dir: &Path, opts: LocatorOptions) -> Result<Locator> {
+        let reader = IndexReader::open(index_dir)?;
+        if reader.is_empty() {
+            bail!("{}: the index holds no images", index_dir.display());
+        }
+        let model = artefact::load(index_dir, &reader.meta().model)?;
+        let kind = Kind::parse(&model.header.spec.backbone)?;
+        let mut nets = Vec::new();
+        for _ in 0..opts.workers.max(1) {
+            let net = Backbone::load(home, kind, Head::LocalFeatures, SessionOptions { threads: opts.threads })?;
+            model.check_backbone(kind.name(), &net.weights_sha256).with_context(|| artefact::model_path(index_dir).display().to_string())?;
+            nets.push(net);
+        }
+        let seed = reader.meta().trained.as_ref().map_or(1, |t| t.seed);
+        let index = reader.index(seed)?;
+        Ok(Locator {
+            dir: index_dir.to_path_buf(),
+            cfg: model.extract_config(),
+            model,
+            sessions: SessionPool { free: Mutex::new(nets), ready: Condvar::new() },
+            index,
+            items: reader.items().to_vec(),
+            opts,
+        })
+    }
+
+    pub fn dir(&self) -> &Path {
+        &self.dir
+    }
+
+    pub fn model(&self) -> &Model {
+        &self.model
+    }
+
+    pub fn index(&self) -> &Index {
+        &self.index
+    }
+
+    /// Database items by ordinal.
+    pub fn items(&self) -> &[ItemMeta] {
+        &self.items
+    }
+
+    /// The image file of a database item.
+    pub fn item_path(&self, ordinal: usize) -> Option<PathBuf> {
+        self.items.get(ordinal).map(|m| PathBuf::from(&m.path))
+    }
+
+    /// Decodes `bytes` (with the decode limits) and locates the image.
+    pub fn locate_bytes(&self, bytes: &[u8], top: usize) -> Result<Located> {
+        let t = Instant::now();
+        let img = vpr_data::image_io::decode_rgb(bytes, self.opts.limits).map_err(anyhow::Error::msg)?;
+        let decode_ms = ms(t);
+        let mut r = self.locate_image(&img, top)?;
+        r.timings.decode_ms = decode_ms;
+        r.timings.total_ms += decode_ms;
+        Ok(r)
+    }
+
+    /// Reads and locates an image file; errors name the file.
+    pub fn locate_file(&self, path: &Path, top: usize) -> Result<Located> {
+        let t = Instant::now();
+        let img = vpr_data::load_rgb(path, self.opts.limits).with_context(|| path.display().to_string())?;
+        let decode_ms = ms(t);
+        let mut r = self.locate_image(&img, top).with_context(|| path.display().to_string())?;
+        r.timings.decode_ms = decode_ms;
+        r.timings.total_ms += decode_ms;
+        Ok(r)
+    }
+
+    /// The global descriptor of an image (what the index is searched with).
+    pub fn describe(&self, img: &image::RgbImage) -> Result<(Vec<f32>, Timings)> {
+        let t = Instant::now();
+        let prepared = prepare(img, self.cfg.max_side);
+        let feats = self.sessions.with(|net| extract_batch(net, &[&prepared], self.cfg))?;
+        let features_ms = ms(t);
+        let t = Instant::now();
+        let Some(f) = feats.first() else { bail!("the network returned no features") };
+        let v = self.model.describe(f)?;
+        Ok((v, Timings { features_ms, pool_ms: ms(t), ..Default::default() }))
+    }
+
+    /// Locates a decoded image: its `top` best database matches and the position estimate.
+    pub fn locate_image(&self, img: &image::RgbImage, top: usize) -> Result<Located> {
+        let (v, mut timings) = self.describe(img)?;
+        let t = Instant::now();
+        let k = top.max(1).max(self.opts.estimate.top_k);
+        let params = SearchParams { nprobe: self.opts.nprobe, rerank: self.opts.rerank };
+        let hits = self.index.search_hits(&v, k, params).pop().unwrap_or_default();
+        timings.search_ms = ms(t);
+        let all: Vec<Match> = hits
+            .iter()
+            .enumerate()
+            .filter_map(|(r, h)| {
+                let m = self.items.get(h.id as usize)?;
+                Some(Match {
+                    rank: r + 1,
+                    ordinal: h.id as usize,
+                    id: m.id.clone(),
+                    path: m.path.clone(),
+                    lat: m.lat,
+                    lon: m.lon,
+                    heading_deg: m.heading,
+                    frame: m.frame,
+                    score: h.score,
+                })
+            })
+            .collect();
+        let cands: Vec<Candidate> = all
+            .iter()
+            .take(self.opts.estimate.top_k)
+            .filter_map(|m| Some(Candidate { lat: m.lat?, lon: m.lon?, score: m.score, heading_deg: m.heading_deg }))
+            .collect();
+        let estimate = estimate_position(&cands, &self.opts.estimate);
+        let mut matches = all;
+        matches.truncate(top.max(1));
+        timings.total_ms = timings.features_ms + timings.pool_ms + timings.search_ms;
+        Ok(Located { matches, estimate, timings })
+    }
+}
+
+fn ms(t: Instant) -> f64 {
+    t.elapsed().as_secs_f64() * 1e3
+}

@@ -1,0 +1,127 @@
+//! `vpr query`: where were these photos taken? Top-N database images and a position estimate.
+
+use crate::inputs::collect_images;
+use anyhow::{bail, Result};
+use clap::Args;
+use rayon::prelude::*;
+use std::path::{Path, PathBuf};
+use vpr_locate::{Located, Locator, LocatorOptions};
+
+#[derive(Args)]
+pub struct QueryArgs {
+    /// Index directory (`vpr index build`).
+    #[arg(long)]
+    index: PathBuf,
+    /// Query images (files or folders).
+    #[arg(required = true)]
+    images: Vec<PathBuf>,
+    /// Matches per query.
+    #[arg(long, default_value_t = 10)]
+    top: usize,
+    /// Inverted lists scanned per query (IVF indexes).
+    #[arg(long, default_value_t = 32)]
+    nprobe: usize,
+    /// Images processed at once (each with its own network session).
+    #[arg(long, default_value_t = 2)]
+    parallel: usize,
+    /// Write all results as JSON here.
+    #[arg(long)]
+    json: Option<PathBuf>,
+    /// Write matches as CSV here (query, rank, id, path, score, lat, lon, distance_m).
+    #[arg(long)]
+    csv: Option<PathBuf>,
+}
+
+#[derive(serde::Serialize)]
+struct QueryResult<'a> {
+    query: String,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    error: Option<String>,
+    #[serde(flatten, skip_serializing_if = "Option::is_none")]
+    located: Option<&'a Located>,
+}
+
+pub fn run(home: &Path, a: QueryArgs) -> Result<()> {
+    let paths = collect_images(&a.images)?;
+    if paths.is_empty() {
+        bail!("no query images");
+    }
+    let cores = std::thread::available_parallelism().map_or(2, |n| n.get());
+    let workers = a.parallel.clamp(1, paths.len());
+    let opts = LocatorOptions { workers, threads: (cores / workers).max(1), nprobe: a.nprobe, ..Default::default() };
+    let locator = Locator::open(home, &a.index, opts)?;
+    let pool = rayon::ThreadPoolBuilder::new().num_threads(workers).build()?;
+    let results: Vec<Result<Located>> = pool.install(|| paths.par_iter().map(|p| locator.locate_file(p, a.top)).collect());
+
+    let mut out = Vec::new();
+    let mut csv = String::from("query,rank,id,path,score,lat,lon,distance_m\n");
+    let mut failed = 0;
+    for (p, r) in paths.iter().zip(&results) {
+        let q = p.display().to_string();
+        match r {
+            Ok(l) => {
+                print_one(&q, l);
+                for m in &l.matches {
+                    let dist = match (&l.estimate, m.lat, m.lon) {
+                        (Some(e), Some(la), Some(lo)) => format!("{:.1}", vpr_geo::haversine(e.lat, e.lon, la, lo)),
+                        _ => String::new(),
+                    };
+                    let opt = |v: Option<f64>| v.map(|x| format!("{x:.7}")).unwrap_or_default();
+                    csv.push_str(&format!("{},{},{},{},{:.6},{},{},{dist}\n", field(&q), m.rank, field(&m.id), field(&m.path), m.score, opt(m.lat), opt(m.lon)));
+                }
+                out.push(QueryResult { query: q, error: None, located: Some(l) });
+            }
+            Err(e) => {
+                failed += 1;
+                eprintln!("{q}: {e:#}");
+                out.push(QueryResult { query: q, error: Some(format!("{e:#}")), located: None });
+            }
+        }
+    }
+    if let Some(j) = &a.json {
+        vpr_data::write_atomic(j, &serde_json::to_vec_pretty(&out)?)?;
+    }
+    if let Some(c) = &a.csv {
+        vpr_data::write_atomic(c, csv.as_bytes())?;
+    }
+    if failed == paths.len() {
+        bail!("no query image could be located");
+    }
+    Ok(())
+}
+
+fn print_one(q: &str, l: &Located) {
+    println!("{q}");
+    match &l.estimate {
+        Some(e) => {
+            let heading = e.heading_deg.map(|h| format!(", heading {h:.0} deg")).unwrap_or_default();
+            println!(
+                "  estimate   {:.6}, {:.6} +- {:.0} m (confidence {:.2}, {} of the top matches agree{heading})",
+                e.lat, e.lon, e.radius_m, e.confidence, e.support
+            );
+        }
+        None => println!("  estimate   none (the matches carry no lat/lon)"),
+    }
+    for m in &l.matches {
+        let at = match (m.lat, m.lon, m.frame) {
+            (Some(a), Some(o), _) => format!("{a:.6}, {o:.6}"),
+            (_, _, Some(f)) => format!("frame {f}"),
+            _ => String::new(),
+        };
+        println!("  {:>3}. {:.4}  {}  {at}", m.rank, m.score, m.id);
+    }
+    let t = &l.timings;
+    println!(
+        "  time       {:.0} ms (decode {:.0}, features {:.0}, pooling {:.0}, search {:.1})",
+        t.total_ms, t.decode_ms, t.features_ms, t.pool_ms, t.search_ms
+    );
+}
+
+/// A CSV field, quoted when it holds a separator or quote.
+fn field(s: &str) -> String {
+    if s.contains([',', '"', '\n']) {
+        format!("\"{}\"", s.replace('"', "\"\""))
+    } else {
+        s.to_string()
+    }
+}

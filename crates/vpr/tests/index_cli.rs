@@ -1,0 +1,184 @@
+//! `vpr index` and `vpr query` on real images and real weights: build, query, info, resume after
+//! SIGKILL at random points, and corrupted index files.
+
+use std::collections::HashSet;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+use std::time::{Duration, Instant};
+
+fn shared(rel: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data").join(rel)
+}
+
+fn vpr(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_vpr")).args(args).output().expect("run vpr")
+}
+
+fn text(o: &Output) -> String {
+    format!("{}{}", String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr))
+}
+
+fn s(p: &Path) -> &str {
+    p.to_str().unwrap()
+}
+
+fn train(images: &Path, pipeline: &str, out: &Path) {
+    let o = vpr(&["train", "--images", s(images), "--pipeline", pipeline, "--kmeans-iters", "8", "--out", s(out)]);
+    assert!(o.status.success(), "{}", text(&o));
+}
+
+#[test]
+fn build_query_and_info_on_gardens_point() {
+    let d = tempfile::tempdir().unwrap();
+    let model = d.path().join("gp.vprm");
+    train(&shared("gardens-point-mini/ref"), "effnet-lite0/s16/top500/pca40 | vlad(k=16) | none", &model);
+    let index = d.path().join("gp-index");
+    let o = vpr(&["index", "build", "--model", s(&model), "--dataset", s(&shared("gardens-point-mini")), "--out", s(&index), "--commit-every", "3"]);
+    assert!(o.status.success(), "{}", text(&o));
+    assert!(text(&o).contains("10 images (10 added, 0 already there, 0 failed)"), "{}", text(&o));
+
+    let o = vpr(&["index", "info", "--index", s(&index), "--json"]);
+    assert!(o.status.success(), "{}", text(&o));
+    let info: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(info["images"], 10);
+    assert_eq!(info["segments"], 4, "10 images committed 3 at a time");
+    assert_eq!(info["with_frame"], 10, "gt.csv sequences carry frame numbers");
+    assert_eq!(info["factory"], "Flat");
+    assert_eq!(info["dim"], 640);
+
+    // Building again is a no-op: everything is already committed.
+    let o = vpr(&["index", "build", "--model", s(&model), "--dataset", s(&shared("gardens-point-mini")), "--out", s(&index)]);
+    assert!(o.status.success() && text(&o).contains("(0 added, 10 already there"), "{}", text(&o));
+
+    // The database images themselves, as queries, must come back first with similarity 1: the
+    // query path (decode, resize, CNN, selection, pooling, search) is the one the build used.
+    let json = d.path().join("q.json");
+    let csv = d.path().join("q.csv");
+    let o = vpr(&["query", "--index", s(&index), s(&shared("gardens-point-mini/ref")), "--top", "3", "--json", s(&json), "--csv", s(&csv)]);
+    assert!(o.status.success(), "{}", text(&o));
+    let res: Vec<serde_json::Value> = serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
+    assert_eq!(res.len(), 10);
+    for r in &res {
+        let q = Path::new(r["query"].as_str().unwrap()).file_name().unwrap().to_string_lossy().into_owned();
+        let m = r["matches"].as_array().unwrap();
+        assert_eq!(m.len(), 3);
+        assert_eq!(m[0]["id"], format!("ref/{q}"), "{}", text(&o));
+        assert!(m[0]["score"].as_f64().unwrap() > 0.999, "{}", text(&o));
+        assert!(m[1]["score"].as_f64().unwrap() < 0.999 && m[1]["score"].as_f64() >= m[2]["score"].as_f64(), "{}", text(&o));
+        assert!(r["estimate"].is_null(), "frames only: no lat/lon estimate");
+    }
+    assert_eq!(std::fs::read_to_string(&csv).unwrap().lines().count(), 1 + 30);
+
+    // A query image that cannot be decoded is an error naming it; the others still answer.
+    let bad = d.path().join("broken.jpg");
+    std::fs::write(&bad, b"\xff\xd8\xff garbage").unwrap();
+    let o = vpr(&["query", "--index", s(&index), s(&bad), s(&shared("gardens-point-mini/query/0.jpg"))]);
+    assert!(o.status.success() && text(&o).contains("broken.jpg"), "{}", text(&o));
+    assert!(!text(&o).contains("panicked"));
+
+    // Adding with another model is refused; a damaged segment file is named.
+    let other = d.path().join("other.vprm");
+    train(&shared("gardens-point-mini/query"), "effnet-lite0/s16/top500/pca40 | vlad(k=16) | none", &other);
+    let o = vpr(&["index", "add", "--index", s(&index), "--images", s(&shared("gardens-point-mini/query"))]);
+    assert!(o.status.success() && text(&o).contains("20 images (10 added"), "{}", text(&o));
+    let o = vpr(&["index", "build", "--model", s(&other), "--images", s(&shared("gardens-point-mini/query")), "--out", s(&index)]);
+    assert!(!o.status.success() && text(&o).contains("another model"), "{}", text(&o));
+    let seg = std::fs::read_dir(&index).unwrap().map(|e| e.unwrap().path()).find(|p| p.extension().is_some_and(|e| e == "vec")).unwrap();
+    let mut bytes = std::fs::read(&seg).unwrap();
+    let n = bytes.len();
+    bytes[n - 5] ^= 0x10;
+    std::fs::write(&seg, &bytes).unwrap();
+    for args in [vec!["index", "info", "--index", s(&index)], vec!["query", "--index", s(&index), s(&bad)]] {
+        let o = vpr(&args);
+        let name = seg.file_name().unwrap().to_string_lossy().into_owned();
+        assert!(!o.status.success() && text(&o).contains(&name) && text(&o).contains("checksum"), "{}", text(&o));
+    }
+    std::fs::write(&seg, &bytes[..n / 2]).unwrap();
+    let o = vpr(&["index", "info", "--index", s(&index)]);
+    assert!(!o.status.success() && text(&o).contains("truncated"), "{}", text(&o));
+}
+
+/// A small deterministic generator for kill times (seeded from the clock, printed on failure).
+struct Lcg(u64);
+impl Lcg {
+    fn next(&mut self, lo: u64, hi: u64) -> u64 {
+        self.0 = self.0.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+        lo + (self.0 >> 33) % (hi - lo)
+    }
+}
+
+#[test]
+fn build_killed_at_random_points_resumes_with_every_image_once() {
+    let d = tempfile::tempdir().unwrap();
+    // 150 Nordland summer thumbnails: small enough for many commits in a few seconds.
+    let all: Vec<PathBuf> = (1..=150).map(|i| shared(&format!("nordland-thumbs/nordland_trimmed/summer/images-{:05}.png", i * 10))).collect();
+    let list = d.path().join("db.txt");
+    std::fs::write(&list, all.iter().map(|p| p.display().to_string()).collect::<Vec<_>>().join("\n")).unwrap();
+    let model = d.path().join("gem.vprm");
+    train(&shared("gardens-point-mini/ref"), "gem", &model);
+    let index = d.path().join("idx");
+    let build = ["index", "build", "--model", s(&model), "--images", s(&list), "--out", s(&index), "--commit-every", "5", "--batch", "5", "--threads", "1"];
+
+    let seed = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap().as_nanos() as u64;
+    let mut rng = Lcg(seed);
+    let mut kills = 0;
+    let mut finished = false;
+    for round in 0..40 {
+        let mut child = Command::new(env!("CARGO_BIN_EXE_vpr")).args(build).stdout(std::process::Stdio::null()).stderr(std::process::Stdio::null()).spawn().unwrap();
+        // Early rounds die young (often before the first commit); later ones live longer so the build ends.
+        let wait = Duration::from_millis(rng.next(50, 600 + 150 * round));
+        let t = Instant::now();
+        let mut done = None;
+        while t.elapsed() < wait {
+            if let Some(st) = child.try_wait().unwrap() {
+                done = Some(st);
+                break;
+            }
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        match done {
+            Some(st) => {
+                assert!(st.success(), "build failed on its own in round {round} (seed {seed})");
+                finished = true;
+                break;
+            }
+            None => {
+                child.kill().unwrap(); // SIGKILL
+                child.wait().unwrap();
+                kills += 1;
+            }
+        }
+    }
+    assert!(finished, "the build never finished (seed {seed})");
+    assert!(kills >= 3, "only {kills} kills: the test did not interrupt the build (seed {seed})");
+    // One more run must find nothing to do.
+    let o = vpr(&build);
+    assert!(o.status.success() && text(&o).contains("150 images (0 added, 150 already there, 0 failed)"), "seed {seed}: {}", text(&o));
+
+    // Every image exactly once, checksums verified by the reader, no leftover files.
+    let r = vpr_index::IndexReader::open(&index).unwrap();
+    assert_eq!(r.len(), 150, "seed {seed}");
+    let ids: HashSet<&str> = r.items().iter().map(|m| m.id.as_str()).collect();
+    assert_eq!(ids.len(), 150, "seed {seed}: duplicated items");
+    let want: HashSet<String> = all.iter().map(|p| p.display().to_string()).collect();
+    assert_eq!(ids.iter().map(|s| s.to_string()).collect::<HashSet<_>>(), want, "seed {seed}");
+
+    // The interrupted index holds the same vectors as one built in a single go.
+    let clean = d.path().join("clean");
+    let mut once = build.to_vec();
+    once[7] = s(&clean);
+    let o = vpr(&once);
+    assert!(o.status.success(), "{}", text(&o));
+    let c = vpr_index::IndexReader::open(&clean).unwrap();
+    let (va, vb) = (r.vectors().unwrap(), c.vectors().unwrap());
+    let by_id: std::collections::HashMap<&str, usize> = c.items().iter().enumerate().map(|(i, m)| (m.id.as_str(), i)).collect();
+    for (i, m) in r.items().iter().enumerate() {
+        let j = by_id[m.id.as_str()];
+        let diff = va.row(i).iter().zip(vb.row(j)).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
+        assert!(diff < 1e-5, "{}: differs by {diff} (seed {seed})", m.id);
+    }
+    let files: Vec<String> = std::fs::read_dir(&index).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).collect();
+    let segs = r.meta().segments.len();
+    assert_eq!(files.iter().filter(|f| f.starts_with("seg-")).count(), 3 * segs, "leftover files after {kills} kills: {files:?}");
+    eprintln!("{kills} SIGKILLs (seed {seed}), {segs} segments, every image once");
+}
