@@ -439,9 +439,7 @@ mod tests {
     #[test]
     fn reads_daejeon_positions() {
         let p = BenchConfig::default().daejeon_csv.unwrap();
-        if !p.exists() {
-            return; // shared data absent on this machine
-        }
+        assert!(p.exists(), "{} missing: the tests read ../shared/data", p.display());
         let pos = read_positions(&p).unwrap();
         assert_eq!(pos.len() * 8, DAEJEON_ITEMS);
         assert!(pos.iter().all(|(lat, lon)| (36.0..37.0).contains(lat) && (127.0..128.0).contains(lon)));
