@@ -62,20 +62,22 @@ pub struct Estimate {
 }
 
 /// Estimates the query position from its candidates; `None` when no candidate has a valid
-/// position. Candidates with non-finite or out-of-range coordinates or scores are ignored.
+/// position. Candidates with a non-finite score are ignored. A candidate without a valid position
+/// (NaN or out-of-range coordinates: a database image whose place is unknown) never joins a
+/// cluster but keeps its share of the total weight, so it lowers the confidence: a place
+/// supported by one located match among many unlocated ones is not a confident place.
 pub fn estimate_position(cands: &[Candidate], cfg: &EstimateConfig) -> Option<Estimate> {
-    let mut order: Vec<usize> = (0..cands.len())
-        .filter(|&i| {
-            let c = &cands[i];
-            c.lat.is_finite() && c.lon.is_finite() && c.lat.abs() <= 90.0 && c.lon.abs() <= 180.0 && c.score.is_finite()
-        })
-        .collect();
-    order.sort_by(|&a, &b| cands[b].score.total_cmp(&cands[a].score).then(a.cmp(&b)));
-    order.truncate(cfg.top_k.max(1));
-    let best = *order.first()?;
+    let mut ranked: Vec<usize> = (0..cands.len()).filter(|&i| cands[i].score.is_finite()).collect();
+    ranked.sort_by(|&a, &b| cands[b].score.total_cmp(&cands[a].score).then(a.cmp(&b)));
+    ranked.truncate(cfg.top_k.max(1));
+    let top_score = cands[*ranked.first()?].score;
     let t = if cfg.temperature > 0.0 { cfg.temperature } else { 1.0 };
-    let weight: Vec<f64> = order.iter().map(|&i| (((cands[i].score - cands[best].score) / t) as f64).exp()).collect();
-    let total: f64 = weight.iter().sum();
+    let w = |i: usize| (((cands[i].score - top_score) / t) as f64).exp();
+    let total: f64 = ranked.iter().map(|&i| w(i)).sum();
+    let placed = |c: &Candidate| c.lat.is_finite() && c.lon.is_finite() && c.lat.abs() <= 90.0 && c.lon.abs() <= 180.0;
+    let order: Vec<usize> = ranked.iter().copied().filter(|&i| placed(&cands[i])).collect();
+    let best = *order.first()?;
+    let weight: Vec<f64> = order.iter().map(|&i| w(i)).collect();
 
     // Local planar frame around the best candidate: metres east/north. At city scale the
     // equirectangular error is far below the retrieval error.
@@ -198,8 +200,13 @@ mod tests {
         assert!(estimate_position(&[], &EstimateConfig::default()).is_none());
         let bad = [c(f64::NAN, LON, 0.9, None), c(95.0, LON, 0.9, None), c(LAT, LON, f32::NAN, None)];
         assert!(estimate_position(&bad, &EstimateConfig::default()).is_none());
-        let mixed = [bad[0], c(LAT, LON, 0.5, None)];
-        assert_eq!(estimate_position(&mixed, &EstimateConfig::default()).unwrap().members, vec![1]);
+        // An unlocated better match lowers the confidence of the located one.
+        let mixed = [bad[0], c(LAT, LON, 0.9, None)];
+        let e = estimate_position(&mixed, &EstimateConfig::default()).unwrap();
+        assert_eq!(e.members, vec![1]);
+        assert!((e.confidence - 0.5).abs() < 1e-9, "{e:?}");
+        let nan_score = [bad[2], c(LAT, LON, 0.5, None)];
+        assert_eq!(estimate_position(&nan_score, &EstimateConfig::default()).unwrap().confidence, 1.0);
     }
 
     #[test]

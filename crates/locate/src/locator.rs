@@ -236,7 +236,8 @@ impl Locator {
         let cands: Vec<Candidate> = all
             .iter()
             .take(self.opts.estimate.top_k)
-            .filter_map(|m| Some(Candidate { lat: m.lat?, lon: m.lon?, score: m.score, heading_deg: m.heading_deg }))
+            // Matches without a position take part as unplaced candidates: they lower the confidence.
+            .map(|m| Candidate { lat: m.lat.unwrap_or(f64::NAN), lon: m.lon.unwrap_or(f64::NAN), score: m.score, heading_deg: m.heading_deg })
             .collect();
         let estimate = estimate_position(&cands, &self.opts.estimate);
         let mut matches = all;
