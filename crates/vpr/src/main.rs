@@ -9,6 +9,7 @@ mod index_cmd;
 mod inputs;
 mod models;
 mod query;
+mod serve;
 mod train;
 
 use anyhow::Result;
@@ -54,6 +55,8 @@ enum Cmd {
     },
     /// Where were these photos taken? Top-N database images and a position estimate.
     Query(query::QueryArgs),
+    /// HTTP service and web page: POST a photo to /v1/locate, get the place (`serve load`: load test).
+    Serve(serve::ServeArgs),
 }
 
 fn main() {
@@ -69,6 +72,7 @@ fn main() {
         Cmd::Features(a) => features::run(&home, a),
         Cmd::Index { cmd } => index_cmd::run(&home, cmd),
         Cmd::Query(a) => query::run(&home, a),
+        Cmd::Serve(a) => serve::run(&home, a),
     };
     if let Err(e) = r {
         eprintln!("error: {e:#}");

@@ -1,0 +1,245 @@
+//! `vpr serve`: the locator as a long-running HTTP service with a web page (crate `vpr-server`),
+//! and `vpr serve load`: a closed-loop load test against a running service.
+
+use anyhow::{bail, Context, Result};
+use clap::{Args, Subcommand};
+use std::collections::BTreeMap;
+use std::net::SocketAddr;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::Duration;
+use vpr_locate::{Locator, LocatorOptions};
+use vpr_server::{DbItem, Estimate, Hit, LocateService, Outcome};
+
+#[derive(Args)]
+#[command(args_conflicts_with_subcommands = true, subcommand_negates_reqs = true)]
+pub struct ServeArgs {
+    #[command(subcommand)]
+    cmd: Option<ServeCmd>,
+    #[command(flatten)]
+    run: RunArgs,
+}
+
+#[derive(Subcommand)]
+enum ServeCmd {
+    /// Load-test a running `vpr serve`: N clients post one photo back to back for a fixed time.
+    Load(LoadArgs),
+}
+
+#[derive(Args)]
+struct RunArgs {
+    /// Index directory (`vpr index build`).
+    #[arg(long, required = true)]
+    index: Option<PathBuf>,
+    /// Address to listen on. Loopback by default: the service has no authentication, so exposing
+    /// it (e.g. 0.0.0.0:8080) is a deliberate choice.
+    #[arg(long, default_value = "127.0.0.1:8080")]
+    addr: SocketAddr,
+    /// Queries processed at once (each holds one network session).
+    #[arg(long, default_value_t = 1)]
+    workers: usize,
+    /// ONNX Runtime threads per network session (default: cores / workers).
+    #[arg(long)]
+    threads: Option<usize>,
+    /// Queries that may wait for a worker; more are refused with 503.
+    #[arg(long, default_value_t = 32)]
+    queue: usize,
+    /// Largest accepted upload, in MiB (413 beyond).
+    #[arg(long, default_value_t = 25)]
+    max_upload_mb: usize,
+    /// Largest accepted image, in megapixels (refused before decoding).
+    #[arg(long, default_value_t = 50)]
+    max_megapixels: u64,
+    /// Largest accepted image side, in pixels (refused before decoding).
+    #[arg(long, default_value_t = 16384)]
+    max_side: u32,
+    /// Whole-request timeout in seconds (upload, queue and work).
+    #[arg(long, default_value_t = 30.0)]
+    timeout_s: f64,
+    /// Matches returned when a request does not ask for a number.
+    #[arg(long, default_value_t = 10)]
+    top: usize,
+    /// Inverted lists scanned per query (IVF indexes).
+    #[arg(long, default_value_t = 32)]
+    nprobe: usize,
+}
+
+#[derive(Args)]
+struct LoadArgs {
+    /// The photo to post.
+    image: PathBuf,
+    /// The service.
+    #[arg(long, default_value = "127.0.0.1:8080")]
+    addr: SocketAddr,
+    /// Concurrent clients (one keep-alive connection each).
+    #[arg(long, default_value_t = 32)]
+    clients: usize,
+    /// Seconds to run.
+    #[arg(long, default_value_t = 60.0)]
+    duration_s: f64,
+    /// Stop after this many requests even if time is left.
+    #[arg(long, default_value_t = 1_000_000)]
+    max_requests: u64,
+    /// Matches asked for per request.
+    #[arg(long, default_value_t = 10)]
+    top: usize,
+    /// Also write the report as JSON here.
+    #[arg(long)]
+    json: Option<PathBuf>,
+}
+
+/// The locator behind the HTTP layer.
+struct LocatorService {
+    locator: Locator,
+    info: serde_json::Value,
+}
+
+impl LocateService for LocatorService {
+    fn items(&self) -> Vec<DbItem> {
+        self.locator
+            .items()
+            .iter()
+            .enumerate()
+            .map(|(i, m)| DbItem {
+                id: m.id.clone(),
+                path: self.locator.item_path(i).unwrap_or_else(|| PathBuf::from(&m.path)),
+                lat: m.lat,
+                lon: m.lon,
+                heading_deg: m.heading,
+                frame: m.frame,
+            })
+            .collect()
+    }
+
+    fn locate(&self, image: &image::RgbImage, top: usize) -> Result<Outcome> {
+        let r = self.locator.locate_image(image, top)?;
+        let t = r.timings;
+        let timings_ms =
+            BTreeMap::from([("features".to_string(), t.features_ms), ("pool".into(), t.pool_ms), ("search".into(), t.search_ms)]);
+        Ok(Outcome {
+            hits: r.matches.iter().map(|m| Hit { ordinal: m.ordinal, score: m.score }).collect(),
+            estimate: r.estimate.map(|e| Estimate {
+                lat: e.lat,
+                lon: e.lon,
+                radius_m: e.radius_m,
+                confidence: e.confidence,
+                heading_deg: e.heading_deg,
+                support: e.support,
+            }),
+            timings_ms,
+        })
+    }
+
+    fn info(&self) -> serde_json::Value {
+        self.info.clone()
+    }
+}
+
+pub fn run(home: &Path, a: ServeArgs) -> Result<()> {
+    match a.cmd {
+        Some(ServeCmd::Load(l)) => load(l),
+        None => serve(home, a.run),
+    }
+}
+
+fn serve(home: &Path, a: RunArgs) -> Result<()> {
+    let Some(index) = a.index else { bail!("--index is required") };
+    if a.workers == 0 || a.top == 0 || a.timeout_s <= 0.0 || a.max_upload_mb == 0 {
+        bail!("--workers, --top, --timeout-s and --max-upload-mb must be positive");
+    }
+    let cores = std::thread::available_parallelism().map_or(2, |n| n.get());
+    let threads = a.threads.unwrap_or((cores / a.workers).max(1));
+    let limits = vpr_data::ImageLimits { max_side: a.max_side, max_pixels: a.max_megapixels.saturating_mul(1_000_000) };
+    let opts = LocatorOptions { workers: a.workers, threads, nprobe: a.nprobe, limits, ..Default::default() };
+    let t = std::time::Instant::now();
+    let locator = Locator::open(home, &index, opts).with_context(|| format!("{}: cannot open the index", index.display()))?;
+    let info = serde_json::json!({
+        "index": index.display().to_string(),
+        "pipeline": locator.model().header.pipeline,
+        "images": locator.items().len(),
+        "workers": a.workers,
+        "threads_per_worker": threads,
+    });
+    let n = locator.items().len();
+    let svc: Arc<dyn LocateService> = Arc::new(LocatorService { locator, info });
+    let cfg = vpr_server::Config {
+        max_upload_bytes: a.max_upload_mb << 20,
+        image_limits: limits,
+        workers: a.workers,
+        queue: a.queue,
+        request_timeout: Duration::from_secs_f64(a.timeout_s),
+        default_top: a.top.min(100),
+        ..Default::default()
+    };
+    let router = vpr_server::router(svc, cfg);
+    // Two async threads are plenty for HTTP; the CPU work runs on the blocking pool, bounded by
+    // the workers semaphore (plus two thumbnail jobs).
+    let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
+    rt.block_on(async move {
+        let listener = tokio::net::TcpListener::bind(a.addr).await.with_context(|| format!("cannot listen on {}", a.addr))?;
+        let local = listener.local_addr()?;
+        if !local.ip().is_loopback() {
+            eprintln!("vpr serve: warning: listening on {local}, not loopback: anyone who can reach it can query it");
+        }
+        // Tests and scripts read this line to learn the port (with --addr 127.0.0.1:0).
+        eprintln!("vpr serve: listening on http://{local} ({n} images, index opened in {:.1} s)", t.elapsed().as_secs_f64());
+        vpr_server::serve(listener, router, shutdown_signal()).await.context("server failed")?;
+        eprintln!("vpr serve: stopped");
+        Ok::<_, anyhow::Error>(())
+    })
+}
+
+/// Ctrl-C or SIGTERM: stop accepting, finish what is in flight.
+async fn shutdown_signal() {
+    let ctrl_c = async {
+        let _ = tokio::signal::ctrl_c().await;
+    };
+    #[cfg(unix)]
+    let term = async {
+        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+            Ok(mut s) => {
+                s.recv().await;
+            }
+            Err(_) => std::future::pending::<()>().await,
+        }
+    };
+    #[cfg(not(unix))]
+    let term = std::future::pending::<()>();
+    tokio::select! { _ = ctrl_c => {}, _ = term => {} }
+}
+
+fn load(a: LoadArgs) -> Result<()> {
+    let body = std::fs::read(&a.image).with_context(|| format!("{}: cannot read", a.image.display()))?;
+    let content_type = match image::guess_format(&body) {
+        Ok(image::ImageFormat::Png) => "image/png",
+        Ok(image::ImageFormat::WebP) => "image/webp",
+        Ok(image::ImageFormat::Jpeg) => "image/jpeg",
+        _ => "application/octet-stream",
+    };
+    let cfg = vpr_server::load::LoadConfig {
+        addr: a.addr,
+        clients: a.clients.max(1),
+        duration: Duration::from_secs_f64(a.duration_s.max(0.1)),
+        max_requests: a.max_requests,
+        body: body.into(),
+        content_type: content_type.into(),
+        top: a.top,
+    };
+    eprintln!("vpr serve load: {} clients for {:.0} s against http://{}", cfg.clients, a.duration_s, a.addr);
+    let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
+    let r = rt.block_on(vpr_server::load::run(cfg))?;
+    println!(
+        "{} clients, {:.1} s: {} requests, {} ok, {} errors; {:.2} requests/s; latency p50 {:.0} ms, p90 {:.0} ms, p99 {:.0} ms, max {:.0} ms",
+        r.clients, r.seconds, r.requests, r.ok, r.errors, r.requests_per_s, r.p50_ms, r.p90_ms, r.p99_ms, r.max_ms
+    );
+    for e in &r.sample_errors {
+        println!("  error: {e}");
+    }
+    if let Some(p) = &a.json {
+        std::fs::write(p, serde_json::to_vec_pretty(&r)?).with_context(|| p.display().to_string())?;
+    }
+    if r.errors > 0 {
+        bail!("{} of {} requests failed", r.errors, r.requests);
+    }
+    Ok(())
+}

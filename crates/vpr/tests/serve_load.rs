@@ -1,0 +1,57 @@
+//! Load test over loopback: `vpr serve load` runs 32 concurrent clients (one keep-alive connection
+//! each, back-to-back requests) against `vpr serve` on the small real index for 60 s, then stops
+//! by itself; it must report 0 errors. `VPR_LOAD_SECONDS` and `VPR_LOAD_CLIENTS` change the run.
+//! Its report (requests/s, p50/p90/p99) is printed and written to target/tmp/serve-load.json.
+
+#[path = "serve_common.rs"]
+mod common;
+
+use common::Server;
+use std::time::{Duration, Instant};
+
+fn env_or(name: &str, default: f64) -> f64 {
+    std::env::var(name).ok().and_then(|v| v.parse().ok()).unwrap_or(default)
+}
+
+#[test]
+fn thirty_two_clients_for_a_minute_without_errors() {
+    let seconds = env_or("VPR_LOAD_SECONDS", 60.0);
+    let clients = env_or("VPR_LOAD_CLIENTS", 32.0) as usize;
+    // The queue holds every client, so none is refused; a closed loop of 32 clients on one
+    // CPU-bound worker pool waits about 32 service times per request, hence the long timeout.
+    let queue = clients.to_string();
+    let mut srv = Server::start(&["--workers", "2", "--threads", "1", "--queue", &queue, "--timeout-s", "300"]);
+    let tmp = std::path::PathBuf::from(env!("CARGO_TARGET_TMPDIR"));
+    let photo = tmp.join("serve-load-query.jpg");
+    std::fs::write(&photo, common::tokyo_query_jpeg(1024)).unwrap();
+    let report = tmp.join("serve-load.json");
+
+    let t = Instant::now();
+    let o = common::vpr()
+        .args(["serve", "load"])
+        .arg(&photo)
+        .args(["--addr", &srv.addr.to_string(), "--clients", &clients.to_string(), "--duration-s", &seconds.to_string()])
+        .arg("--json")
+        .arg(&report)
+        .output()
+        .unwrap();
+    let out = format!("{}{}", String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr));
+    println!("{out}");
+    assert!(o.status.success(), "{out}\nserver log:\n{}", srv.log.lock().unwrap());
+    // It stops by itself: the duration plus at most the requests then in flight.
+    assert!(t.elapsed() < Duration::from_secs_f64(seconds + 120.0), "took {:?}", t.elapsed());
+
+    let r: serde_json::Value = serde_json::from_slice(&std::fs::read(&report).unwrap()).unwrap();
+    assert_eq!(r["errors"], 0, "{r}");
+    assert_eq!(r["clients"].as_u64(), Some(clients as u64));
+    assert!(r["ok"].as_u64().unwrap() >= clients as u64, "every client got answers: {r}");
+    assert_eq!(r["ok"], r["requests"]);
+    let (p50, p99) = (r["p50_ms"].as_f64().unwrap(), r["p99_ms"].as_f64().unwrap());
+    assert!(p50 > 0.0 && p99 >= p50, "{r}");
+    assert!(srv.alive());
+
+    // The server counted the same requests.
+    let m = vpr_server::client::blocking_request(srv.addr, "GET", "/metrics", &[], Vec::new()).unwrap().text();
+    let line = format!("vpr_http_requests_total{{route=\"/v1/locate\",method=\"POST\",status=\"200\"}} {}", r["ok"]);
+    assert!(m.contains(&line), "{line} in\n{m}");
+}
