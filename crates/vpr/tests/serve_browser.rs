@@ -161,6 +161,8 @@ impl Browser {
 #[test]
 fn the_page_locates_a_photo_and_draws_the_estimate() {
     let Some(bin) = find_chromium() else {
+        // CI installs Chromium (.ci/run), so there a missing browser is a failure, not a skip.
+        assert!(std::env::var_os("CI").is_none(), "CI is set but no Chromium is installed (.ci/run installs Debian's `chromium`)");
         eprintln!("SKIPPED: no Chromium found (install Debian's `chromium` package, or set VPR_CHROMIUM)");
         return;
     };
