@@ -277,19 +277,19 @@ fn gram_route(xc: ArrayView2<f32>, k: usize, denom: f64) -> Result<(Array2<f32>,
     let gram = gram_tn_f64(xc.t());
     let eig = symmetric_eigen(gram.view())?;
     let top = eig.values.first().copied().unwrap_or(0.0);
+    let kept = (0..k.min(eig.values.len())).take_while(|&i| top > 0.0 && eig.values[i] > top * 1e-10).count();
+    // All kept components in one matrix product, U = Xc^T V Lambda^-1/2 (d x kept): with d in the
+    // hundreds of thousands (SPVP) a mat-vec per component is n^2 d strided work, one GEMM is not.
+    let n = xc.nrows();
+    let v = Array2::from_shape_fn((n, kept), |(r, c)| (eig.vectors[[c, r]] / eig.values[c].sqrt()) as f32);
+    let u = par_matmul_tn(xc, v.view())?;
     let mut rows: Vec<Vec<f64>> = Vec::with_capacity(k);
     let mut values = Vec::with_capacity(k);
-    let xc64 = xc.mapv(f64::from);
-    for i in 0..k {
-        let lambda = eig.values[i];
-        if !(top > 0.0 && lambda > top * 1e-10) {
-            break;
-        }
-        let mut u = xc64.t().dot(&eig.vectors.row(i)) / lambda.sqrt();
-        let u_slice = u.as_slice_mut().ok_or(PoolError::InvalidArgument("internal: non-contiguous vector".into()))?;
-        fix_sign(u_slice);
-        rows.push(u_slice.to_vec());
-        values.push(lambda / denom);
+    for i in 0..kept {
+        let mut col: Vec<f64> = u.column(i).iter().map(|&x| f64::from(x)).collect();
+        fix_sign(&mut col);
+        rows.push(col);
+        values.push(eig.values[i] / denom);
     }
     finish_components(rows, values, k, xc.ncols())
 }

@@ -4,6 +4,7 @@ mod bench;
 mod bench_search;
 mod classify;
 mod demo;
+mod eval;
 mod features;
 mod index_cmd;
 mod inputs;
@@ -57,6 +58,7 @@ enum Cmd {
     Query(query::QueryArgs),
     /// HTTP service and web page: POST a photo to /v1/locate, get the place (`serve load`: load test).
     Serve(serve::ServeArgs),
+    #[command(about = "Evaluate pooling pipelines side by side on a dataset with ground truth: a report folder")] Eval(eval::EvalArgs),
 }
 
 fn main() {
@@ -73,6 +75,7 @@ fn main() {
         Cmd::Index { cmd } => index_cmd::run(&home, cmd),
         Cmd::Query(a) => query::run(&home, a),
         Cmd::Serve(a) => serve::run(&home, a),
+        Cmd::Eval(a) => eval::run(&home, a),
     };
     if let Err(e) = r {
         eprintln!("error: {e:#}");

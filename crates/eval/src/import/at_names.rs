@@ -81,13 +81,19 @@ pub fn parse_names(paths: &[String], source: &Path) -> Result<Vec<Item>> {
 /// Import `database/` and `queries/` (or `query/`) folders named by the convention.
 pub fn import(dir: &Path) -> Result<Dataset> {
     let qsub = if dir.join("queries").is_dir() { "queries" } else { "query" };
-    let db = super::list_images(dir, "database", true)?;
-    let q = super::list_images(dir, qsub, true)?;
+    import_folders(dir, "database", qsub)
+}
+
+/// Import the folders `dir/db_sub` and `dir/query_sub` (searched recursively) named by the
+/// convention; paths stay relative to `dir`.
+pub fn import_folders(dir: &Path, db_sub: &str, query_sub: &str) -> Result<Dataset> {
+    let db = super::list_images(dir, db_sub, true)?;
+    let q = super::list_images(dir, query_sub, true)?;
     let name = dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
     Ok(Dataset {
         name,
-        db: parse_names(&db, &dir.join("database"))?,
-        queries: parse_names(&q, &dir.join(qsub))?,
+        db: parse_names(&db, &dir.join(db_sub))?,
+        queries: parse_names(&q, &dir.join(query_sub))?,
         positives: None,
         default_threshold: Some(25.0),
     })

@@ -134,7 +134,8 @@ fn base_prefix(dir: &Path, sample: &str) -> String {
 }
 
 /// Give every item `Frame(n)` if every file name ends in a number.
-fn frame_positions(items: &mut [Item]) {
+/// Frame positions from the numbers ending the file names, when every name has one.
+pub(crate) fn frame_positions(items: &mut [Item]) {
     let nums: Option<Vec<i64>> = items.iter().map(|i| trailing_number(&i.path)).collect();
     if let Some(nums) = nums {
         for (it, n) in items.iter_mut().zip(nums) {

@@ -68,10 +68,16 @@ pub fn import(dir: &Path) -> Result<Dataset> {
         p.dedup();
         positives[qi] = p;
     }
+    // VPR-Bench sets are traverses with numbered frames: the numbers give frame positions, so
+    // a frame-tolerance sweep and frame errors are possible beside the shipped lists.
+    let mut db: Vec<Item> = db.into_iter().map(Item::new).collect();
+    let mut queries: Vec<Item> = q.into_iter().map(Item::new).collect();
+    super::correspondence::frame_positions(&mut db);
+    super::correspondence::frame_positions(&mut queries);
     Ok(Dataset {
         name: dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default(),
-        db: db.into_iter().map(Item::new).collect(),
-        queries: q.into_iter().map(Item::new).collect(),
+        db,
+        queries,
         positives: Some(Positives::Fixed(positives)),
         default_threshold: None,
     })
@@ -88,7 +94,9 @@ mod tests {
         let ds = import(&data("corridor")).unwrap();
         let csv = crate::import::correspondence::import(&data("corridor")).unwrap();
         assert_eq!(ds.positives, csv.positives);
-        assert_eq!(ds.db, csv.db.into_iter().map(|i| Item::new(i.path)).collect::<Vec<_>>());
+        // Both take frame positions from the numbered file names.
+        assert_eq!(ds.db, csv.db);
+        assert_eq!(ds.queries[5].position, Some(vpr_geo::Position::Frame(5)));
         let Some(Positives::Fixed(p)) = &ds.positives else { panic!() };
         assert_eq!(p[0], vec![0, 1, 2]);
         assert_eq!(p[5], vec![3, 4, 5, 6, 7]);
