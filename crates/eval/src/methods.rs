@@ -97,6 +97,9 @@ pub struct RunConfig {
     pub train: TrainConfig,
     /// Results kept per query.
     pub top_n: usize,
+    /// Search structure (vpr-index factory string): `Flat` is exact; a compressed one (`PQ32`,
+    /// `IVF16,PQ32+R`, ...) shows what compression costs in recall on the same descriptors.
+    pub factory: String,
 }
 
 /// Train `spec` on the database features, describe both sets and rank.
@@ -147,7 +150,7 @@ pub fn run(
     let describe_seconds = t1.elapsed().as_secs_f64();
     progress(Stage::Searching);
     let t2 = Instant::now();
-    let ranking = rank(&db_d, &q_d, cfg.top_n, cfg.train.seed)?;
+    let ranking = rank_with(&cfg.factory, &db_d, &q_d, cfg.top_n, cfg.train.seed)?;
     Ok(MethodOutput {
         model,
         db: db_d,
@@ -162,12 +165,20 @@ pub fn run(
 /// Exact inner-product ranking of `db` for each query (vpr-index's flat index), the best
 /// `top_n` (or the whole database if smaller).
 pub fn rank(db: &Array2<f32>, queries: &Array2<f32>, top_n: usize, seed: u64) -> Result<Vec<Vec<(usize, f32)>>> {
+    rank_with("Flat", db, queries, top_n, seed)
+}
+
+/// Ranking through the index named by `factory` (an IVF index probes a quarter of its lists,
+/// at least 8).
+pub fn rank_with(factory: &str, db: &Array2<f32>, queries: &Array2<f32>, top_n: usize, seed: u64) -> Result<Vec<Vec<(usize, f32)>>> {
     let k = top_n.min(db.nrows());
     if k == 0 || queries.nrows() == 0 {
         return Ok(vec![Vec::new(); queries.nrows()]);
     }
-    let index = vpr_index::Index::build("Flat", db.view(), vpr_index::Metric::InnerProduct, seed)?;
-    let (scores, ids) = index.search(queries.view(), k, 1)?;
+    let index = vpr_index::Index::build(factory, db.view(), vpr_index::Metric::InnerProduct, seed)
+        .with_context(|| format!("building a {factory} index over {} database descriptors", db.nrows()))?;
+    let nprobe = index.spec().ivf.map_or(1, |n| (n / 4).max(8));
+    let (scores, ids) = index.search(queries.view(), k, nprobe)?;
     Ok((0..queries.nrows())
         .map(|q| {
             (0..k).filter(|&j| ids[[q, j]] >= 0).map(|j| (ids[[q, j]] as usize, scores[[q, j]])).collect()

@@ -77,6 +77,10 @@ pub struct EvalArgs {
     /// Results kept per query (recall and precision curves go to this N).
     #[arg(long, default_value_t = 50)]
     top_n: usize,
+    /// Search structure used to rank (vpr-index factory string). `Flat` is exact; e.g. `PQ16` or
+    /// `IVF16,PQ32+R` measure the recall lost to compression on the same descriptors.
+    #[arg(long, default_value = "Flat")]
+    index_factory: String,
     /// Local features sampled for codebooks.
     #[arg(long, default_value_t = 10_000_000)]
     codebook_samples: usize,
@@ -459,6 +463,7 @@ pub fn run(home: &Path, a: EvalArgs) -> Result<()> {
             ..Default::default()
         },
         top_n: a.top_n,
+        factory: a.index_factory.clone(),
     };
     for &k in &kinds {
         for (label, spec) in &specs {
