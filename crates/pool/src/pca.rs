@@ -20,6 +20,7 @@
 
 use ndarray::{Array1, Array2, ArrayView2, Axis};
 use rand::{Rng, SeedableRng};
+use rayon::prelude::*;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
@@ -236,20 +237,28 @@ impl Pca {
             return Err(shape_err("Pca::transform_vec", format!("length {}", self.dim_in()), v.len()));
         }
         let g = self.gains();
-        Ok(self
-            .components
-            .rows()
-            .into_iter()
-            .zip(&g)
-            .map(|(c, gi)| {
-                c.iter()
-                    .zip(v.iter().zip(self.mean.iter()))
-                    .map(|(ci, (vi, mi))| ci * (vi - mi))
-                    .sum::<f32>()
-                    * gi
-            })
-            .collect())
+        // Centre once, then one dot product per component over contiguous rows, in parallel:
+        // for SPVP (215,040-D in) this projection is a large part of the cost of a query.
+        let centred: Vec<f32> = v.iter().zip(self.mean.iter()).map(|(vi, mi)| vi - mi).collect();
+        let comps = self.components.as_standard_layout();
+        let d = centred.len();
+        let flat = comps.as_slice().ok_or_else(|| shape_err("Pca::transform_vec", "contiguous components", "strided"))?;
+        Ok(flat.par_chunks(d.max(1)).zip(g.par_iter()).map(|(row, gi)| dot_f32(row, &centred) * gi).collect())
     }
+}
+
+/// Dot product with eight independent accumulators, so the compiler can keep it in SIMD lanes.
+fn dot_f32(a: &[f32], b: &[f32]) -> f32 {
+    let mut acc = [0.0f32; 8];
+    let (ca, cb) = (a.chunks_exact(8), b.chunks_exact(8));
+    let (ra, rb) = (ca.remainder(), cb.remainder());
+    for (x, y) in ca.zip(cb) {
+        for i in 0..8 {
+            acc[i] += x[i] * y[i];
+        }
+    }
+    let tail: f32 = ra.iter().zip(rb).map(|(x, y)| x * y).sum();
+    acc.iter().sum::<f32>() + tail
 }
 
 fn column_mean(x: ArrayView2<f32>) -> Array1<f64> {
