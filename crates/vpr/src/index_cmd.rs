@@ -298,7 +298,8 @@ fn info(dir: &Path, json: bool) -> Result<()> {
     println!("model      {} -> {}-D ({}; sha256 {})", model.header.pipeline, model.header.output_dim, model.header.spec.backbone, m.model.sha256);
     let trained = match &m.trained {
         Some(t) => format!("trained on the first {} vectors (seed {})", t.covers, t.seed),
-        None => "no training needed".into(),
+        None if vpr_locate::build::needs_training(&m.factory)? => "not trained yet (trained when opened)".into(),
+        None => "exact scan, no training needed".into(),
     };
     println!("structure  {} ({}, {} storage), {trained}", m.factory, m.metric, m.storage);
     println!("on disk    {:.1} MB", bytes as f64 / 1e6);
