@@ -110,8 +110,8 @@ impl Lcg {
 #[test]
 fn build_killed_at_random_points_resumes_with_every_image_once() {
     let d = tempfile::tempdir().unwrap();
-    // 150 Nordland summer thumbnails: small enough for many commits in a few seconds.
-    let all: Vec<PathBuf> = (1..=150).map(|i| shared(&format!("nordland-thumbs/nordland_trimmed/summer/images-{:05}.png", i * 10))).collect();
+    // 600 Nordland summer thumbnails: small enough for many commits in a few seconds.
+    let all: Vec<PathBuf> = (1..=600).map(|i| shared(&format!("nordland-thumbs/nordland_trimmed/summer/images-{:05}.png", i * 10))).collect();
     let list = d.path().join("db.txt");
     std::fs::write(&list, all.iter().map(|p| p.display().to_string()).collect::<Vec<_>>().join("\n")).unwrap();
     let model = d.path().join("gem.vprm");
@@ -122,44 +122,46 @@ fn build_killed_at_random_points_resumes_with_every_image_once() {
     let seed = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap().as_nanos() as u64;
     let mut rng = Lcg(seed);
     let mut kills = 0;
+    let mut mid_build_kills = 0;
     let mut finished = false;
-    for round in 0..40 {
+    let held = |dir: &Path| vpr_index::IndexReader::open(dir).map(|r| r.len()).unwrap_or(0);
+    for round in 0..10 {
         let mut child = Command::new(env!("CARGO_BIN_EXE_vpr")).args(build).stdout(std::process::Stdio::null()).stderr(std::process::Stdio::null()).spawn().unwrap();
-        // Early rounds die young (often before the first commit); later ones live longer so the build ends.
-        let wait = Duration::from_millis(rng.next(50, 600 + 150 * round));
-        let t = Instant::now();
-        let mut done = None;
-        while t.elapsed() < wait {
-            if let Some(st) = child.try_wait().unwrap() {
-                done = Some(st);
-                break;
+        let before = held(&index);
+        // The first rounds are killed at a random moment shortly after the build commits
+        // something new (so every kill lands mid-build, between or inside commits, whatever the
+        // machine's speed); the last round runs to the end.
+        if round < 4 {
+            let t = Instant::now();
+            while child.try_wait().unwrap().is_none() && held(&index) <= before && t.elapsed() < Duration::from_secs(120) {
+                std::thread::sleep(Duration::from_millis(2));
             }
-            std::thread::sleep(Duration::from_millis(5));
-        }
-        match done {
-            Some(st) => {
-                assert!(st.success(), "build failed on its own in round {round} (seed {seed})");
-                finished = true;
-                break;
-            }
-            None => {
+            std::thread::sleep(Duration::from_millis(rng.next(0, 60)));
+            if child.try_wait().unwrap().is_none() {
                 child.kill().unwrap(); // SIGKILL
                 child.wait().unwrap();
                 kills += 1;
+                let now = held(&index);
+                mid_build_kills += (now > 0 && now < all.len()) as usize;
+                continue;
             }
         }
+        let st = child.wait().unwrap();
+        assert!(st.success(), "build failed on its own in round {round} (seed {seed})");
+        finished = true;
+        break;
     }
     assert!(finished, "the build never finished (seed {seed})");
-    assert!(kills >= 3, "only {kills} kills: the test did not interrupt the build (seed {seed})");
+    assert!(mid_build_kills >= 3, "{kills} kills, {mid_build_kills} after a partial commit: the test did not interrupt the build (seed {seed})");
     // One more run must find nothing to do.
     let o = vpr(&build);
-    assert!(o.status.success() && text(&o).contains("150 images (0 added, 150 already there, 0 failed)"), "seed {seed}: {}", text(&o));
+    assert!(o.status.success() && text(&o).contains("600 images (0 added, 600 already there, 0 failed)"), "seed {seed}: {}", text(&o));
 
     // Every image exactly once, checksums verified by the reader, no leftover files.
     let r = vpr_index::IndexReader::open(&index).unwrap();
-    assert_eq!(r.len(), 150, "seed {seed}");
+    assert_eq!(r.len(), 600, "seed {seed}");
     let ids: HashSet<&str> = r.items().iter().map(|m| m.id.as_str()).collect();
-    assert_eq!(ids.len(), 150, "seed {seed}: duplicated items");
+    assert_eq!(ids.len(), 600, "seed {seed}: duplicated items");
     let want: HashSet<String> = all.iter().map(|p| p.display().to_string()).collect();
     assert_eq!(ids.iter().map(|s| s.to_string()).collect::<HashSet<_>>(), want, "seed {seed}");
 
@@ -180,5 +182,5 @@ fn build_killed_at_random_points_resumes_with_every_image_once() {
     let files: Vec<String> = std::fs::read_dir(&index).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).collect();
     let segs = r.meta().segments.len();
     assert_eq!(files.iter().filter(|f| f.starts_with("seg-")).count(), 3 * segs, "leftover files after {kills} kills: {files:?}");
-    eprintln!("{kills} SIGKILLs (seed {seed}), {segs} segments, every image once");
+    eprintln!("{kills} SIGKILLs ({mid_build_kills} mid-build, seed {seed}), {segs} segments, every image once");
 }
