@@ -34,7 +34,7 @@ impl Default for MetricsConfig {
 }
 
 /// Queries grouped by the rank of their first correct result.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize)]
 pub struct Outcomes {
     pub rank1: usize,
     pub rank2_5: usize,

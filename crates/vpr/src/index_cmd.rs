@@ -1,6 +1,6 @@
 //! `vpr index build|add|info`: an index directory from a trained model and database images.
 
-use crate::inputs::{collect_images, progress};
+use crate::inputs::{collect_images, is_image_list, progress, read_image_list};
 use anyhow::{bail, Context, Result};
 use clap::{Args, Subcommand};
 use std::collections::HashMap;
@@ -168,11 +168,8 @@ pub fn db_images(s: &Source) -> Result<Vec<DbImage>> {
     }
     // (file, id): a list's entries are identified as written; folder contents by their path
     // below the folder given.
-    let files: Vec<(PathBuf, String)> = if s.images.len() == 1 && s.images[0].extension().is_some_and(|e| e == "txt") {
-        let list = &s.images[0];
-        let text = std::fs::read_to_string(list).with_context(|| format!("{}: cannot read", list.display()))?;
-        let base = list.parent().unwrap_or(Path::new("."));
-        text.lines().map(str::trim).filter(|l| !l.is_empty() && !l.starts_with('#')).map(|l| (base.join(l), l.to_string())).collect()
+    let files: Vec<(PathBuf, String)> = if s.images.len() == 1 && is_image_list(&s.images[0]) {
+        read_image_list(&s.images[0])?
     } else {
         let roots: Vec<PathBuf> = s.images.iter().map(|p| if p.is_dir() { p.clone() } else { p.parent().map(Path::to_path_buf).unwrap_or_default() }).collect();
         collect_images(&s.images)?

@@ -1,6 +1,6 @@
 //! Turning command-line paths into a list of image files, and writing per-image results.
 
-use anyhow::Result;
+use anyhow::{Context, Result};
 use std::path::{Path, PathBuf};
 
 const IMAGE_EXTENSIONS: [&str; 5] = ["jpg", "jpeg", "png", "webp", "jfif"];
@@ -36,6 +36,19 @@ pub fn collect_images(paths: &[PathBuf]) -> Result<Vec<PathBuf>> {
         }
     }
     Ok(out)
+}
+
+/// True for a `.txt` path: a list of image paths, one per line.
+pub fn is_image_list(p: &Path) -> bool {
+    p.extension().is_some_and(|e| e == "txt")
+}
+
+/// The entries of an image list (blank lines and `#` comments skipped), each as the file
+/// (relative entries resolved against the list's folder) and the entry as written.
+pub fn read_image_list(list: &Path) -> Result<Vec<(PathBuf, String)>> {
+    let text = std::fs::read_to_string(list).with_context(|| format!("{}: cannot read", list.display()))?;
+    let base = list.parent().unwrap_or(Path::new("."));
+    Ok(text.lines().map(str::trim).filter(|l| !l.is_empty() && !l.starts_with('#')).map(|l| (base.join(l), l.to_string())).collect())
 }
 
 /// Output file names, one per input: the file stem, made unique with the parent folder name (and a

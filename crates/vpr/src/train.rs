@@ -1,7 +1,7 @@
 //! `vpr train` and `vpr describe`: a folder of images to a trained pipeline (one model file), and
 //! images to descriptors with that model.
 
-use crate::inputs::{collect_images, progress};
+use crate::inputs::{collect_images, is_image_list, progress, read_image_list};
 use anyhow::{bail, Context, Result};
 use clap::Args;
 use std::path::{Path, PathBuf};
@@ -64,10 +64,8 @@ pub struct DescribeArgs {
 }
 
 fn list_images(p: &Path) -> Result<Vec<PathBuf>> {
-    if p.is_file() && p.extension().is_some_and(|e| e == "txt") {
-        let text = std::fs::read_to_string(p).with_context(|| format!("{}: cannot read", p.display()))?;
-        let base = p.parent().unwrap_or(Path::new("."));
-        return Ok(text.lines().map(str::trim).filter(|l| !l.is_empty() && !l.starts_with('#')).map(|l| base.join(l)).collect());
+    if p.is_file() && is_image_list(p) {
+        return Ok(read_image_list(p)?.into_iter().map(|(f, _)| f).collect());
     }
     collect_images(&[p.to_path_buf()])
 }

@@ -145,17 +145,6 @@ fn flat_png(w: u32, h: u32) -> Vec<u8> {
     out.into_inner()
 }
 
-fn crc32(data: &[u8]) -> u32 {
-    let mut c = 0xffff_ffffu32;
-    for &b in data {
-        c ^= b as u32;
-        for _ in 0..8 {
-            c = if c & 1 != 0 { 0xedb8_8320 ^ (c >> 1) } else { c >> 1 };
-        }
-    }
-    !c
-}
-
 /// A valid PNG declaring 30000 x 30000 pixels with almost no data:
 /// it must be refused from the header, before a byte is allocated for pixels.
 fn png_header_bomb() -> Vec<u8> {
@@ -165,14 +154,14 @@ fn png_header_bomb() -> Vec<u8> {
     ihdr.extend_from_slice(&30000u32.to_be_bytes());
     ihdr.extend_from_slice(&[8, 2, 0, 0, 0]);
     b.extend_from_slice(&ihdr);
-    b.extend_from_slice(&crc32(&ihdr).to_be_bytes());
+    b.extend_from_slice(&crc32fast::hash(&ihdr).to_be_bytes());
     // A tiny IDAT (zlib stream of ten zero bytes) and IEND, so the header parses like a real file.
     for (kind, body) in [(&b"IDAT"[..], &[0x78, 0x9c, 0x63, 0x60, 0x80, 0, 0, 0, 0x0a, 0, 1][..]), (&b"IEND"[..], &[][..])] {
         b.extend_from_slice(&(body.len() as u32).to_be_bytes());
         let mut chunk = kind.to_vec();
         chunk.extend_from_slice(body);
         b.extend_from_slice(&chunk);
-        b.extend_from_slice(&crc32(&chunk).to_be_bytes());
+        b.extend_from_slice(&crc32fast::hash(&chunk).to_be_bytes());
     }
     b
 }

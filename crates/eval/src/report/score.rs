@@ -7,7 +7,7 @@ use vpr_geo::EstimateConfig;
 
 use crate::dataset::{Dataset, Positives};
 use crate::evaluate::{evaluate, EvalConfig, ThresholdReport};
-use crate::metrics::MetricsConfig;
+use crate::metrics::{MetricsConfig, Outcomes};
 use crate::plot::outcome_map::class_of;
 use crate::position_error::{is_geographic, position_errors, stats, ErrorStats};
 use crate::truth::{ground_truth, TruthSource, TruthUsed};
@@ -53,15 +53,6 @@ pub struct Entry {
     /// Precision@N for N = 1..=max_n.
     pub precision: Vec<f64>,
     pub outcomes: Outcomes,
-}
-
-#[derive(Debug, Clone, Copy, Serialize)]
-pub struct Outcomes {
-    pub rank1: usize,
-    pub rank2_5: usize,
-    pub rank6_10: usize,
-    pub rank11_20: usize,
-    pub not_within_20: usize,
 }
 
 impl Entry {
@@ -121,7 +112,6 @@ pub struct Scores {
 
 fn entry(t: &ThresholdReport, unit: Option<&str>) -> Entry {
     let m = &t.metrics;
-    let o = m.outcomes;
     Entry {
         threshold: t.threshold,
         unit: t.threshold.and(unit.map(str::to_string)),
@@ -133,13 +123,7 @@ fn entry(t: &ThresholdReport, unit: Option<&str>) -> Entry {
         without_positives: m.without_positives,
         recall: m.recall.iter().map(|r| r.1).collect(),
         precision: m.precision.iter().map(|r| r.1).collect(),
-        outcomes: Outcomes {
-            rank1: o.rank1,
-            rank2_5: o.rank2_5,
-            rank6_10: o.rank6_10,
-            rank11_20: o.rank11_20,
-            not_within_20: o.not_within_20,
-        },
+        outcomes: m.outcomes,
     }
 }
 
