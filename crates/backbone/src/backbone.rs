@@ -7,40 +7,14 @@ use anyhow::{bail, Result};
 use ndarray::{Array4, ArrayD, ArrayView4};
 use std::path::Path;
 
-/// A backbone network by vpr name.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum Kind {
-    EffnetLite0,
-    EffnetLite2,
-    Xfeat,
-}
+pub use vpr_core::BackboneKind;
 
-impl Kind {
-    pub const ALL: [Kind; 3] = [Kind::EffnetLite0, Kind::EffnetLite2, Kind::Xfeat];
-
-    pub fn parse(name: &str) -> Result<Kind> {
-        Ok(match name {
-            "effnet-lite0" | "lite0" => Kind::EffnetLite0,
-            "effnet-lite2" | "lite2" => Kind::EffnetLite2,
-            "xfeat" => Kind::Xfeat,
-            other => bail!("unknown backbone {other:?} (known: effnet-lite0, effnet-lite2, xfeat)"),
-        })
-    }
-
-    pub fn name(self) -> &'static str {
-        match self {
-            Kind::EffnetLite0 => "effnet-lite0",
-            Kind::EffnetLite2 => "effnet-lite2",
-            Kind::Xfeat => "xfeat",
-        }
-    }
-
-    fn variant(self) -> Option<effnet::Variant> {
-        match self {
-            Kind::EffnetLite0 => Some(effnet::LITE0),
-            Kind::EffnetLite2 => Some(effnet::LITE2),
-            Kind::Xfeat => None,
-        }
+/// The EfficientNet variant behind a backbone name (None: XFeat).
+fn variant(kind: BackboneKind) -> Option<effnet::Variant> {
+    match kind {
+        BackboneKind::EffnetLite0 => Some(effnet::LITE0),
+        BackboneKind::EffnetLite2 => Some(effnet::LITE2),
+        BackboneKind::Xfeat => None,
     }
 }
 
@@ -58,7 +32,7 @@ pub enum Head {
 
 /// A loaded backbone.
 pub struct Backbone {
-    pub kind: Kind,
+    pub kind: BackboneKind,
     net: Net,
     /// sha256 of the converted weight file, so artefacts can record exactly what made them.
     pub weights_sha256: String,
@@ -66,26 +40,30 @@ pub struct Backbone {
 
 impl Backbone {
     /// Load `kind` from the vpr home and build a session for `head`.
-    pub fn load(home: &Path, kind: Kind, head: Head, opts: SessionOptions) -> Result<Backbone> {
-        let onnx = Self::graph(home, kind, head)?;
-        let bytes = std::fs::read(store::weights_path(home, kind.name()))?;
+    pub fn load(home: &Path, kind: BackboneKind, head: Head, opts: SessionOptions) -> Result<Backbone> {
+        // The weight file is read once: parsed for the graph and hashed for the record.
+        let weights = store::read_weights(home, kind.name())?;
+        let onnx = Self::graph_from(kind, head, &weights.state)?;
         let net = Net::from_onnx(home, &onnx, opts)?;
-        Ok(Backbone { kind, net, weights_sha256: store::sha256_hex(&bytes) })
+        Ok(Backbone { kind, net, weights_sha256: weights.sha256 })
     }
 
     /// The ONNX graph vpr emits for `kind` and `head` (also used by benchmarks and exports).
-    pub fn graph(home: &Path, kind: Kind, head: Head) -> Result<Vec<u8>> {
-        let w = store::load_weights(home, kind.name())?;
-        match kind.variant() {
+    pub fn graph(home: &Path, kind: BackboneKind, head: Head) -> Result<Vec<u8>> {
+        Self::graph_from(kind, head, &store::read_weights(home, kind.name())?.state)
+    }
+
+    fn graph_from(kind: BackboneKind, head: Head, w: &crate::torch::StateDict) -> Result<Vec<u8>> {
+        match variant(kind) {
             Some(v) => {
                 let outs = match head {
                     Head::All => effnet::Outputs::ALL,
                     Head::Logits => effnet::Outputs::LOGITS,
                     Head::LocalFeatures => effnet::Outputs::S16,
                 };
-                effnet::build_graph(v, &w, outs)
+                effnet::build_graph(v, w, outs)
             }
-            None => xfeat::build_graph(&w),
+            None => xfeat::build_graph(w),
         }
     }
 

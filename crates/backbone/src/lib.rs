@@ -15,5 +15,5 @@ pub mod store;
 pub mod torch;
 pub mod xfeat;
 
-pub use backbone::{image_tensor, Backbone, Head, Kind};
+pub use backbone::{image_tensor, Backbone, BackboneKind, Head};
 pub use runtime::SessionOptions;

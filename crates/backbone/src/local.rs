@@ -11,90 +11,12 @@
 //! the centre of the feature's cell; `scale` is the cell's side in original pixels.
 
 use crate::keypoints::{detect_and_compute, KeypointConfig};
-use crate::{Backbone, Kind};
+use crate::{Backbone, BackboneKind as Kind};
 use anyhow::{bail, Result};
 use image::RgbImage;
 use ndarray::{s, Array2, Array4, ArrayView2, ArrayView3, Axis, Ix3};
 
-/// Local features of one image.
-#[derive(Clone, Debug, Default)]
-pub struct LocalFeatures {
-    /// (N, D) descriptors, rows L2-normalised.
-    pub desc: Array2<f32>,
-    /// (N, 2) x, y in original-image pixels.
-    pub xy: Array2<f32>,
-    /// Side of each feature's cell, in original-image pixels.
-    pub scale: Vec<f32>,
-    /// Saliency score (higher = kept first).
-    pub score: Vec<f32>,
-    /// Original image (width, height).
-    pub image_size: (u32, u32),
-}
-
-impl LocalFeatures {
-    /// Build a feature set with unit scales, checking that the parts agree and are finite.
-    pub fn new(desc: Array2<f32>, xy: Array2<f32>, score: Vec<f32>, image_size: (u32, u32)) -> Result<Self, String> {
-        let scale = vec![1.0; desc.nrows()];
-        let f = LocalFeatures { desc, xy, scale, score, image_size };
-        f.validate()?;
-        Ok(f)
-    }
-
-    /// Check the invariants: one xy pair, score and scale per descriptor, a positive image size,
-    /// finite values. Fields are public, so consumers re-check before trusting them.
-    pub fn validate(&self) -> Result<(), String> {
-        let n = self.desc.nrows();
-        if self.xy.dim() != (n, 2) {
-            return Err(format!("local features: xy is {:?}, expected ({n}, 2)", self.xy.dim()));
-        }
-        if self.score.len() != n || self.scale.len() != n {
-            return Err(format!("local features: {n} descriptors but {} scores, {} scales", self.score.len(), self.scale.len()));
-        }
-        if self.image_size.0 == 0 || self.image_size.1 == 0 {
-            return Err(format!("local features: image size must be positive, got {:?}", self.image_size));
-        }
-        if self.desc.iter().chain(self.xy.iter()).any(|v| !v.is_finite()) {
-            return Err("local features: non-finite descriptor or position".into());
-        }
-        Ok(())
-    }
-
-    pub fn len(&self) -> usize {
-        self.desc.nrows()
-    }
-    pub fn is_empty(&self) -> bool {
-        self.len() == 0
-    }
-    /// Descriptor dimension.
-    pub fn dim(&self) -> usize {
-        self.desc.ncols()
-    }
-}
-
-/// How features are taken from a backbone's maps.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum Mode {
-    Dense,
-    Sparse,
-}
-
-#[derive(Clone, Copy, Debug)]
-pub struct ExtractConfig {
-    /// Features kept per image.
-    pub top_k: usize,
-    /// Longer image side is scaled down to at most this many pixels before the network.
-    pub max_side: u32,
-    pub mode: Mode,
-    /// L2-normalise dense descriptors (DELF-style); false keeps raw activations for MAC/SPoC/GeM.
-    /// XFeat keypoint descriptors are always unit vectors.
-    pub normalize: bool,
-}
-
-impl Default for ExtractConfig {
-    fn default() -> Self {
-        ExtractConfig { top_k: 1000, max_side: 640, mode: Mode::Dense, normalize: true }
-    }
-}
+pub use vpr_core::{l2_normalize, l2_normalize_rows, ExtractConfig, LocalFeatures, Mode, DEFAULT_TOP_K};
 
 /// An image resized for the network, with the factors back to original pixels.
 pub struct Prepared {
@@ -110,6 +32,21 @@ pub fn network_size(w: u32, h: u32, max_side: u32) -> (u32, u32) {
     let s = (max_side as f64 / w.max(h) as f64).min(1.0);
     let f = |v: u32| (((v as f64 * s) as u32) / 32 * 32).max(32);
     (f(w), f(h))
+}
+
+/// [`prepare`] with every image setting of `cfg`: a small image is first scaled up to
+/// `cfg.upscale_to` (Catmull-Rom; feature positions then refer to the scaled image), then resized
+/// for the network.
+pub fn prepare_for(img: &RgbImage, cfg: &ExtractConfig) -> Prepared {
+    match cfg.upscale_to {
+        Some(u) if img.width().max(img.height()) < u => {
+            let s = u as f64 / img.width().max(img.height()) as f64;
+            let w = ((img.width() as f64 * s).round() as u32).max(1);
+            let h = ((img.height() as f64 * s).round() as u32).max(1);
+            prepare(&image::imageops::resize(img, w, h, image::imageops::FilterType::CatmullRom), cfg.max_side)
+        }
+        _ => prepare(img, cfg.max_side),
+    }
 }
 
 /// Resize (bilinear) to the network size and lay out as (1, 3, H, W) 0..255 floats.
@@ -157,9 +94,6 @@ impl SelectConfig {
         SelectConfig { top_k: DEFAULT_TOP_K, min_score: None, stride, image_size: None, normalize: true }
     }
 }
-
-/// Default number of locations kept per image (DELF keeps up to 1000).
-pub const DEFAULT_TOP_K: usize = 1000;
 
 fn activation_norms(map: ArrayView3<f32>) -> Vec<f32> {
     let (_, h, w) = map.dim();
@@ -213,37 +147,6 @@ pub fn select_top_k(map: ArrayView3<f32>, score: ScoreSource<'_>, cfg: &SelectCo
     let image_size = cfg.image_size.unwrap_or(((w as f32 * cfg.stride).round() as u32, (h as f32 * cfg.stride).round() as u32));
     let score = order.iter().map(|&i| scores[i]).collect();
     Ok(LocalFeatures { desc, xy, scale: vec![cfg.stride; n], score, image_size })
-}
-
-/// Every location of the map in row-major order (row i is location i, score = activation norm):
-/// the dense set used to run R-MAC or the spatial methods on a full map.
-pub fn all_locations(map: ArrayView3<f32>, stride: f32, normalize: bool) -> Result<LocalFeatures> {
-    let (_, h, w) = map.dim();
-    let cfg = SelectConfig { top_k: h * w, min_score: None, stride, image_size: None, normalize };
-    let mut f = select_top_k(map, ScoreSource::Map(ndarray::ArrayView2::from_shape((h, w), &vec![0f32; h * w])?), &cfg)?;
-    f.score = activation_norms(map);
-    Ok(f)
-}
-
-/// Scale every row to unit L2 norm; rows with norm below 1e-12 (all-zero activations) are left as
-/// they are rather than turned into NaN.
-pub fn l2_normalize_rows(x: &mut Array2<f32>) {
-    for mut r in x.rows_mut() {
-        let n = r.dot(&r).sqrt();
-        if n > 1e-12 {
-            r.mapv_inplace(|v| v / n);
-        }
-    }
-}
-
-/// Scale `v` to unit L2 norm in place (unchanged if its norm is below 1e-12). The norm is summed in
-/// f64: global descriptors reach 200,000 dimensions.
-pub fn l2_normalize(v: &mut [f32]) {
-    let n = v.iter().map(|&x| f64::from(x) * f64::from(x)).sum::<f64>().sqrt();
-    if n > 1e-12 {
-        let inv = (1.0 / n) as f32;
-        v.iter_mut().for_each(|x| *x *= inv);
-    }
 }
 
 /// Map network-pixel positions and scales of `f` to original-image pixels.
@@ -306,6 +209,9 @@ pub fn extract_batch(net: &mut Backbone, batch: &[&Prepared], cfg: ExtractConfig
     }
     Ok(result)
 }
+
+#[cfg(test)]
+mod selection_tests;
 
 #[cfg(test)]
 mod tests {

@@ -2,7 +2,7 @@
 //! decodes and resizes the next chunk while ONNX Runtime runs the current one. A file that cannot be
 //! read is reported to the sink as an error for that image and the rest goes on.
 
-use crate::local::{extract_batch, prepare, ExtractConfig, LocalFeatures, Prepared};
+use crate::local::{extract_batch, prepare_for, ExtractConfig, LocalFeatures, Prepared};
 use crate::Backbone;
 use anyhow::Result;
 use rayon::prelude::*;
@@ -28,7 +28,7 @@ pub fn extract_images(
                     .par_iter()
                     .enumerate()
                     .map(|(i, p)| {
-                        let r = vpr_data::load_rgb(p, limits).map(|img| prepare(&img, cfg.max_side)).map_err(|e| e.to_string());
+                        let r = vpr_data::load_rgb(p, limits).map(|img| prepare_for(&img, &cfg)).map_err(|e| e.to_string());
                         (c * batch + i, r)
                     })
                     .collect();

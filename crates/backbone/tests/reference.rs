@@ -3,7 +3,7 @@
 
 use ndarray::{ArrayD, Axis};
 use std::path::{Path, PathBuf};
-use vpr_backbone::{image_tensor, store, Backbone, Head, Kind, SessionOptions};
+use vpr_backbone::{image_tensor, store, Backbone, Head, BackboneKind, SessionOptions};
 
 fn shared(rel: &str) -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data").join(rel)
@@ -23,12 +23,12 @@ fn max_abs_diff(a: &ArrayD<f32>, b: &ArrayD<f32>) -> f32 {
     a.iter().zip(b.iter()).map(|(x, y)| (x - y).abs()).fold(0.0, f32::max)
 }
 
-fn load(kind: Kind, head: Head) -> Backbone {
+fn load(kind: BackboneKind, head: Head) -> Backbone {
     Backbone::load(&store::default_home(), kind, head, SessionOptions::default())
         .unwrap_or_else(|e| panic!("{e:#}\n(the models must be fetched first: `cargo run --release -- models fetch`)"))
 }
 
-fn check_effnet(kind: Kind, tag: &str) {
+fn check_effnet(kind: BackboneKind, tag: &str) {
     let mut net = load(kind, Head::All);
     for img in ["coffee", "chelsea"] {
         let out = net.run(input(&format!("reference-outputs/{img}_224.png")).view()).unwrap();
@@ -48,17 +48,17 @@ fn check_effnet(kind: Kind, tag: &str) {
 
 #[test]
 fn effnet_lite0_matches_pytorch() {
-    check_effnet(Kind::EffnetLite0, "lite0");
+    check_effnet(BackboneKind::EffnetLite0, "lite0");
 }
 
 #[test]
 fn effnet_lite2_matches_pytorch() {
-    check_effnet(Kind::EffnetLite2, "lite2");
+    check_effnet(BackboneKind::EffnetLite2, "lite2");
 }
 
 #[test]
 fn xfeat_matches_pytorch() {
-    let mut net = load(Kind::Xfeat, Head::All);
+    let mut net = load(BackboneKind::Xfeat, Head::All);
     let out = net.run(input("tokyo-pair/database/tokyo_db.png").view()).unwrap();
     for (i, name) in ["feats_raw", "keypoint_logits", "reliability"].iter().enumerate() {
         let got = out[i].index_axis(Axis(0), 0).to_owned().into_dyn();
@@ -71,7 +71,7 @@ fn xfeat_matches_pytorch() {
 #[test]
 fn xfeat_top1024_keypoints_match_pytorch() {
     use vpr_backbone::keypoints::{detect_and_compute, KeypointConfig};
-    let mut net = load(Kind::Xfeat, Head::All);
+    let mut net = load(BackboneKind::Xfeat, Head::All);
     let out = net.run(input("tokyo-pair/database/tokyo_db.png").view()).unwrap();
     let maps: Vec<_> = out.iter().map(|o| o.index_axis(Axis(0), 0).into_dimensionality::<ndarray::Ix3>().unwrap()).collect();
     let kp = detect_and_compute(maps[0], maps[1], maps[2], KeypointConfig { top_k: 1024, ..Default::default() });
@@ -103,7 +103,7 @@ fn torch_reader_reads_the_original_weight_files() {
         let bytes = std::fs::read(&path).unwrap_or_else(|e| panic!("{}: {e} (run `vpr models fetch`)", path.display()));
         assert_eq!(store::sha256_hex(&bytes), src.sha256, "{}", path.display());
         let sd = vpr_backbone::torch::read_file(&path).unwrap();
-        let converted = store::load_weights(&home, src.name).unwrap();
+        let converted = store::read_weights(&home, src.name).unwrap().state;
         assert!(sd == converted, "{}: conversion differs from the stored weights", src.name);
         let n: usize = sd.values().map(|t| t.numel()).sum();
         println!("{}: {} tensors, {n} values", src.name, sd.len());

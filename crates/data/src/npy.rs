@@ -33,9 +33,8 @@ elem!(i32, "<i4");
 elem!(u32, "<u4");
 elem!(u8, "|u1");
 
-/// Serialise `data` with `shape` to `.npy` bytes.
-pub fn to_bytes<T: NpyElem>(shape: &[usize], data: &[T]) -> Vec<u8> {
-    assert_eq!(shape.iter().product::<usize>(), data.len(), "npy shape does not match data length");
+/// The `.npy` header (magic, version, padded dict) of an array of `T` with `shape`.
+fn header<T: NpyElem>(shape: &[usize]) -> Vec<u8> {
     let shape_str = match shape.len() {
         1 => format!("({},)", shape[0]),
         _ => format!("({})", shape.iter().map(|s| s.to_string()).collect::<Vec<_>>().join(", ")),
@@ -45,19 +44,31 @@ pub fn to_bytes<T: NpyElem>(shape: &[usize], data: &[T]) -> Vec<u8> {
     let unpadded = 10 + header.len() + 1;
     header.push_str(&" ".repeat((64 - unpadded % 64) % 64));
     header.push('\n');
-    let mut out = Vec::with_capacity(10 + header.len() + data.len() * T::SIZE);
+    let mut out = Vec::with_capacity(10 + header.len());
     out.extend_from_slice(b"\x93NUMPY\x01\x00");
     out.extend_from_slice(&(header.len() as u16).to_le_bytes());
     out.extend_from_slice(header.as_bytes());
+    out
+}
+
+/// Serialise `data` with `shape` to `.npy` bytes.
+pub fn to_bytes<T: NpyElem>(shape: &[usize], data: &[T]) -> Vec<u8> {
+    assert_eq!(shape.iter().product::<usize>(), data.len(), "npy shape does not match data length");
+    let mut out = header::<T>(shape);
+    out.reserve(data.len() * T::SIZE);
     for &v in data {
         v.to_le(&mut out);
     }
     out
 }
 
-/// Write an `.npy` file atomically.
+/// Write an `.npy` file atomically, streaming (the file is never built in memory: descriptor
+/// arrays of a city run to gigabytes).
 pub fn write<T: NpyElem>(path: &Path, shape: &[usize], data: &[T]) -> io::Result<()> {
-    crate::write_atomic(path, &to_bytes(shape, data))
+    if shape.iter().product::<usize>() != data.len() {
+        return Err(bad(format!("{}: npy shape {shape:?} does not match {} values", path.display(), data.len())));
+    }
+    crate::atomic::write_atomic_with(path, true, |w| write_to(w, shape, data))
 }
 
 fn bad(msg: String) -> io::Error {
@@ -128,9 +139,19 @@ pub fn read_array<T: NpyElem>(path: &Path) -> io::Result<ndarray::ArrayD<T>> {
 }
 
 
-/// Stream one array to any writer (for example a member of an `.npz`).
-pub fn write_to<T: NpyElem, W: Write>(w: &mut W, shape: &[usize], data: &[T]) -> io::Result<()> {
-    w.write_all(&to_bytes(shape, data))
+/// Stream one array to any writer (for example a member of an `.npz`), converting a chunk at a
+/// time.
+pub fn write_to<T: NpyElem, W: Write + ?Sized>(w: &mut W, shape: &[usize], data: &[T]) -> io::Result<()> {
+    w.write_all(&header::<T>(shape))?;
+    let mut buf = Vec::with_capacity((1 << 16) * T::SIZE);
+    for chunk in data.chunks(1 << 16) {
+        buf.clear();
+        for &v in chunk {
+            v.to_le(&mut buf);
+        }
+        w.write_all(&buf)?;
+    }
+    Ok(())
 }
 
 #[cfg(test)]

@@ -2,10 +2,10 @@
 
 use std::fmt;
 
-use crate::dataset::{Dataset, Positives};
+use vpr_dataset::{Dataset, Positives};
 use crate::error::{EvalError, Result};
 use crate::metrics::{self, Metrics, MetricsConfig};
-use crate::truth::{ground_truth, ground_truths, TruthSource, TruthUsed};
+use vpr_dataset::truth::{ground_truth, ground_truths, TruthSource, TruthUsed};
 
 /// What to evaluate.
 #[derive(Debug, Clone, PartialEq)]
@@ -121,7 +121,7 @@ impl fmt::Display for Report {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::dataset::{Item, ThresholdPositives};
+    use vpr_dataset::{Item, ThresholdPositives};
     use vpr_geo::Position;
 
     /// Three database points on a line 0, 15, 35 m east of the query origin (UTM, one zone).
@@ -133,6 +133,7 @@ mod tests {
             queries: vec![Item::new("q0").at(at(30.0)), Item::new("q1").at(at(-100.0))],
             positives: None,
             default_threshold: None,
+            leave_one_out: false,
         }
     }
 

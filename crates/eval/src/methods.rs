@@ -1,50 +1,30 @@
-//! Running one pooling pipeline on local features that were extracted once per backbone:
-//! derive the features the pipeline asks for, train its model on the database, describe
-//! database and queries, and rank the database for each query by exact inner product.
+//! Running one pooling pipeline on local features that were extracted once per backbone: derive
+//! the features the pipeline asks for, train its model on (a sample of) the database, describe
+//! database and queries in batches, and rank the database for each query by exact inner
+//! product — streaming features from their source, so memory holds only the descriptors.
 
 use std::time::Instant;
 
 use anyhow::{Context, Result};
 use ndarray::Array2;
-use rayon::prelude::*;
-use vpr_backbone::local::{l2_normalize_rows, LocalFeatures, Mode};
-use vpr_pool::model::{self, Model, TrainConfig, TrainingSummary};
-use vpr_pool::pipeline::{Layer, LocalTransform, PipelineSpec, Selection};
+use vpr_core::memory::Budget;
+use vpr_core::{l2_normalize_rows, LocalFeatures, Mode};
+use vpr_pool::model::{ModelHeader, TrainingSummary};
+use vpr_pool::pipeline::{LocalTransform, PipelineSpec, Selection};
+use vpr_pool::train::{self, FeatureSource, TrainConfig, TrainEvent};
 
-/// The extraction a set of pipelines needs from one backbone: the mode, and the most features
-/// any of them keeps (None = all). Features are always extracted raw and sorted by score, so
-/// every pipeline's own selection is a prefix, normalised when it asks for it.
+/// The extraction a set of pipelines needs from one backbone: the most features any of them
+/// keeps (None = all). Features are always extracted raw and sorted by score, so every
+/// pipeline's own selection is a prefix, normalised when it asks for it.
 pub fn extraction_for(specs: &[PipelineSpec], mode: Mode) -> Option<usize> {
     let mut most = Some(0usize);
-    for s in specs.iter().filter(|s| mode_of(s) == mode) {
+    for s in specs.iter().filter(|s| s.layer.mode() == mode) {
         most = match (most, s.selection) {
             (_, Selection::All) | (None, _) => None,
             (Some(m), Selection::TopK(k)) => Some(m.max(k)),
         };
     }
     most
-}
-
-/// Dense or sparse extraction for a pipeline.
-pub fn mode_of(spec: &PipelineSpec) -> Mode {
-    if spec.layer == Layer::Keypoints {
-        Mode::Sparse
-    } else {
-        Mode::Dense
-    }
-}
-
-/// A pipeline string with its backbone replaced by `backbone`; the layer follows the backbone
-/// (EfficientNets have `s16`, XFeat `kp` or `s8`), so preset names work for every backbone.
-pub fn for_backbone(spec: &PipelineSpec, backbone: &str) -> PipelineSpec {
-    let mut s = spec.clone();
-    s.backbone = backbone.to_string();
-    s.layer = match (backbone, s.layer) {
-        ("xfeat", Layer::S16) => Layer::Keypoints,
-        ("xfeat", l) => l,
-        (_, _) => Layer::S16,
-    };
-    s
 }
 
 /// The features `spec` sees, from a raw, score-sorted extraction: its top-K prefix, rows
@@ -55,25 +35,34 @@ pub fn derive(f: &LocalFeatures, spec: &PipelineSpec) -> LocalFeatures {
         Selection::TopK(k) => k.min(f.len()),
         Selection::All => f.len(),
     };
-    let mut g = LocalFeatures {
-        desc: f.desc.slice(ndarray::s![..n, ..]).to_owned(),
-        xy: f.xy.slice(ndarray::s![..n, ..]).to_owned(),
-        scale: f.scale[..n].to_vec(),
-        score: f.score[..n].to_vec(),
-        image_size: f.image_size,
-    };
-    if spec.local != LocalTransform::Raw && mode_of(spec) == Mode::Dense {
+    let mut g = f.prefix(n);
+    if spec.local != LocalTransform::Raw && spec.layer.mode() == Mode::Dense {
         l2_normalize_rows(&mut g.desc);
     }
     g
 }
 
+/// A source of raw extractions seen through a pipeline's selection ([`derive`]).
+pub struct Derived<'a, S: FeatureSource + ?Sized> {
+    pub raw: &'a S,
+    pub spec: &'a PipelineSpec,
+}
+
+impl<S: FeatureSource + ?Sized> FeatureSource for Derived<'_, S> {
+    fn len(&self) -> usize {
+        self.raw.len()
+    }
+    fn get(&self, i: usize) -> Result<LocalFeatures> {
+        Ok(derive(&self.raw.get(i)?, self.spec))
+    }
+}
+
 /// Progress of [`run`].
 pub enum Stage<'a> {
-    /// A training stage started (local PCA, codebook, ...).
-    Training(&'a str),
-    /// A k-means iteration finished (iteration, of).
-    KMeans(usize, usize),
+    /// A training stage started or advanced.
+    Training(TrainEvent<'a>),
+    /// Describing `total` images of `set` ("database" or "queries") starts.
+    Describing { set: &'a str, total: usize },
     /// `n` more images described.
     Described(usize),
     Searching,
@@ -81,14 +70,21 @@ pub enum Stage<'a> {
 
 /// What one pipeline produced.
 pub struct MethodOutput {
-    pub model: Model,
+    pub model: ModelHeader,
     pub db: Array2<f32>,
-    pub queries: Array2<f32>,
+    /// None when the queries are the database images (leave-one-out): their descriptors are `db`.
+    pub queries: Option<Array2<f32>>,
     /// Per query: (database index, inner product), best first.
     pub ranking: Vec<Vec<(usize, f32)>>,
     pub train_seconds: f64,
     pub describe_seconds: f64,
     pub search_seconds: f64,
+}
+
+impl MethodOutput {
+    pub fn query_descriptors(&self) -> &Array2<f32> {
+        self.queries.as_ref().unwrap_or(&self.db)
+    }
 }
 
 /// Settings of [`run`].
@@ -100,59 +96,65 @@ pub struct RunConfig {
     /// Search structure (vpr-index factory string): `Flat` is exact; a compressed one (`PQ32`,
     /// `IVF16,PQ32+R`, ...) shows what compression costs in recall on the same descriptors.
     pub factory: String,
+    /// Images described per batch.
+    pub batch: usize,
 }
 
-/// Train `spec` on the database features, describe both sets and rank.
+/// Train `spec` on the database features, describe both sets and rank. `queries` None: the
+/// queries are the database images themselves (leave-one-out). `exclude[q]` (sorted) lists the
+/// database images query `q` must never be matched with.
 pub fn run(
     spec: &PipelineSpec,
-    db: &[LocalFeatures],
-    queries: &[LocalFeatures],
+    db: &dyn FeatureSource,
+    queries: Option<&dyn FeatureSource>,
     weights_sha256: &str,
     cfg: &RunConfig,
+    exclude: Option<&[Vec<usize>]>,
     progress: &(dyn Fn(Stage) + Sync),
 ) -> Result<MethodOutput> {
     let t0 = Instant::now();
-    let db_f: Vec<LocalFeatures> = db.par_iter().map(|f| derive(f, spec)).collect();
-    let q_f: Vec<LocalFeatures> = queries.par_iter().map(|f| derive(f, spec)).collect();
-    let summary =
-        TrainingSummary { images_listed: db.len(), images_used: db.len(), images_skipped: 0, ..Default::default() };
-    let iters = cfg.train.kmeans_iters;
-    let model = model::train(
-        spec,
-        &db_f,
-        weights_sha256,
-        &cfg.train,
-        summary,
-        |s| progress(Stage::Training(s)),
-        |it| progress(Stage::KMeans(it.iteration + 1, iters)),
-    )
-    .context("training")?;
+    let db_f = Derived { raw: db, spec };
+    let summary = TrainingSummary { images_listed: db.len(), ..Default::default() };
+    let model = train::train(spec, &db_f, weights_sha256, &cfg.train, summary, &|e| progress(Stage::Training(e))).context("training")?;
     let train_seconds = t0.elapsed().as_secs_f64();
     let t1 = Instant::now();
-    let describe = |set: &[LocalFeatures]| -> Result<Array2<f32>> {
-        let d = model.header.output_dim;
-        let rows: Vec<Vec<f32>> = set
-            .par_iter()
-            .map(|f| {
-                let v = model.describe(f);
-                progress(Stage::Described(1));
-                v
-            })
-            .collect::<Result<_>>()?;
-        let mut m = Array2::<f32>::zeros((rows.len(), d));
-        for (i, r) in rows.iter().enumerate() {
-            m.row_mut(i).assign(&ndarray::ArrayView1::from(r.as_slice()));
+    let d = model.header.output_dim;
+    let n_q = queries.map_or(0, |q| q.len());
+    // The descriptors, and the copy the exact index holds while ranking.
+    let need = ((2 * db.len() + n_q) * d * 4) as u64;
+    cfg.train
+        .memory
+        .check(
+            &format!("describing {} database and {n_q} query images at {d} dimensions", db.len()),
+            need,
+            "choose a pipeline with a reduction (e.g. `| pca-w(2048)`) or a subset (--stride)",
+        )
+        .map_err(anyhow::Error::msg)?;
+    let describe = |set: &str, src: &dyn FeatureSource| -> Result<Array2<f32>> {
+        progress(Stage::Describing { set, total: src.len() });
+        let derived = Derived { raw: src, spec };
+        let mut out = Array2::<f32>::zeros((src.len(), d));
+        let ids: Vec<usize> = (0..src.len()).collect();
+        for chunk in ids.chunks(cfg.batch.max(1)) {
+            use rayon::prelude::*;
+            let feats: Vec<LocalFeatures> = chunk.par_iter().map(|&i| derived.get(i)).collect::<Result<_>>()?;
+            let rows = model.describe_batch(&feats)?;
+            out.slice_mut(ndarray::s![chunk[0]..chunk[0] + chunk.len(), ..]).assign(&rows);
+            progress(Stage::Described(chunk.len()));
         }
-        Ok(m)
+        Ok(out)
     };
-    let db_d = describe(&db_f).context("describing the database")?;
-    let q_d = describe(&q_f).context("describing the queries")?;
+    let db_d = describe("database", db).context("describing the database")?;
+    let q_d = match queries {
+        Some(q) => Some(describe("queries", q).context("describing the queries")?),
+        None => None,
+    };
     let describe_seconds = t1.elapsed().as_secs_f64();
     progress(Stage::Searching);
     let t2 = Instant::now();
-    let ranking = rank_with(&cfg.factory, &db_d, &q_d, cfg.top_n, cfg.train.seed)?;
+    let ranking = rank_excluding(&cfg.factory, &db_d, q_d.as_ref().unwrap_or(&db_d), cfg.top_n, cfg.train.seed, exclude)?;
     Ok(MethodOutput {
-        model,
+        model: model.header,
         db: db_d,
         queries: q_d,
         ranking,
@@ -165,13 +167,22 @@ pub fn run(
 /// Exact inner-product ranking of `db` for each query (vpr-index's flat index), the best
 /// `top_n` (or the whole database if smaller).
 pub fn rank(db: &Array2<f32>, queries: &Array2<f32>, top_n: usize, seed: u64) -> Result<Vec<Vec<(usize, f32)>>> {
-    rank_with("Flat", db, queries, top_n, seed)
+    rank_excluding("Flat", db, queries, top_n, seed, None)
 }
 
 /// Ranking through the index named by `factory` (an IVF index probes a quarter of its lists,
-/// at least 8).
-pub fn rank_with(factory: &str, db: &Array2<f32>, queries: &Array2<f32>, top_n: usize, seed: u64) -> Result<Vec<Vec<(usize, f32)>>> {
-    let k = top_n.min(db.nrows());
+/// at least 8). With `exclude`, each query's excluded database images are dropped and the list
+/// still holds `top_n` results: the search asks for as many more as the longest exclusion list.
+pub fn rank_excluding(
+    factory: &str,
+    db: &Array2<f32>,
+    queries: &Array2<f32>,
+    top_n: usize,
+    seed: u64,
+    exclude: Option<&[Vec<usize>]>,
+) -> Result<Vec<Vec<(usize, f32)>>> {
+    let extra = exclude.map_or(0, |e| e.iter().map(Vec::len).max().unwrap_or(0));
+    let k = (top_n + extra).min(db.nrows());
     if k == 0 || queries.nrows() == 0 {
         return Ok(vec![Vec::new(); queries.nrows()]);
     }
@@ -181,9 +192,20 @@ pub fn rank_with(factory: &str, db: &Array2<f32>, queries: &Array2<f32>, top_n: 
     let (scores, ids) = index.search(queries.view(), k, nprobe)?;
     Ok((0..queries.nrows())
         .map(|q| {
-            (0..k).filter(|&j| ids[[q, j]] >= 0).map(|j| (ids[[q, j]] as usize, scores[[q, j]])).collect()
+            let skip = exclude.map(|e| &e[q][..]).unwrap_or(&[]);
+            (0..k)
+                .filter(|&j| ids[[q, j]] >= 0)
+                .map(|j| (ids[[q, j]] as usize, scores[[q, j]]))
+                .filter(|(i, _)| skip.binary_search(i).is_err())
+                .take(top_n)
+                .collect()
         })
         .collect())
+}
+
+/// A budget for a run: `limit` bytes, or what the machine has.
+pub fn budget(limit: Option<u64>) -> Budget {
+    Budget::new(limit)
 }
 
 #[cfg(test)]
@@ -191,21 +213,23 @@ mod tests {
     use super::*;
 
     #[test]
-    fn rank_is_exact_inner_product_order() {
+    fn rank_is_exact_inner_product_order_and_skips_exclusions() {
         let db = Array2::from_shape_vec((3, 2), vec![1.0, 0.0, 0.0, 1.0, 0.6, 0.8]).unwrap();
         let q = Array2::from_shape_vec((2, 2), vec![0.0, 1.0, 1.0, 0.1]).unwrap();
         let r = rank(&db, &q, 5, 0).unwrap();
         assert_eq!(r[0].iter().map(|h| h.0).collect::<Vec<_>>(), vec![1, 2, 0]);
         assert_eq!(r[1].iter().map(|h| h.0).collect::<Vec<_>>(), vec![0, 2, 1]);
         assert!((r[1][0].1 - 1.0).abs() < 1e-6);
+        // Leave-one-out style: query 0 may not see item 1, query 1 not item 0; two results each.
+        let ex = vec![vec![1], vec![0]];
+        let r = rank_excluding("Flat", &db, &q, 2, 0, Some(&ex)).unwrap();
+        assert_eq!(r[0].iter().map(|h| h.0).collect::<Vec<_>>(), vec![2, 0]);
+        assert_eq!(r[1].iter().map(|h| h.0).collect::<Vec<_>>(), vec![2, 1]);
     }
 
     #[test]
-    fn presets_follow_the_backbone_and_selections_are_prefixes() {
+    fn selections_are_prefixes() {
         let gem: PipelineSpec = "gem".parse().unwrap();
-        let x = for_backbone(&gem, "xfeat");
-        assert_eq!(x.to_string(), "xfeat/kp/all/raw | gem(p=3) | none");
-        assert_eq!(x.to_string().parse::<PipelineSpec>().unwrap(), x);
         let vlad: PipelineSpec = "vlad".parse().unwrap();
         assert_eq!(extraction_for(&[vlad.clone()], Mode::Dense), Some(1000));
         assert_eq!(extraction_for(&[vlad.clone(), gem.clone()], Mode::Dense), None);

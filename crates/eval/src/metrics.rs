@@ -164,16 +164,7 @@ fn count_within(rankings: &[Vec<usize>], positives: &[Vec<usize>], n: usize) -> 
     rankings.iter().zip(positives).filter(|(r, p)| !p.is_empty() && r.iter().take(n).any(|i| p.contains(i))).count()
 }
 
-/// Median of finite values (mean of the middle two for an even count); `None` when empty.
-pub fn median(values: &[f64]) -> Option<f64> {
-    let mut v: Vec<f64> = values.iter().copied().filter(|x| x.is_finite()).collect();
-    if v.is_empty() {
-        return None;
-    }
-    v.sort_by(f64::total_cmp);
-    let m = v.len() / 2;
-    Some(if v.len() % 2 == 1 { v[m] } else { (v[m - 1] + v[m]) / 2.0 })
-}
+pub use vpr_core::stats::median;
 
 #[cfg(test)]
 mod tests {

@@ -5,7 +5,7 @@
 use serde::Serialize;
 use vpr_geo::{estimate_position, Candidate, Estimate, EstimateConfig, Position};
 
-use crate::dataset::Dataset;
+use vpr_dataset::Dataset;
 use crate::error::Result;
 
 /// Summary of a distribution of errors (metres).
@@ -74,7 +74,7 @@ pub fn position_errors(ds: &Dataset, ranking: &[Vec<(usize, f32)>], cfg: &Estima
             .iter()
             .filter_map(|&(d, score)| {
                 let (lat, lon) = latlon(&ds.db[d].position)?;
-                Some(Candidate { lat, lon, score, heading_deg: ds.db[d].yaw_deg.map(f64::from) })
+                Some(Candidate { lat, lon, score, heading_deg: ds.db[d].heading_deg.map(f64::from) })
             })
             .collect();
         let est = estimate_position(&cands, cfg);

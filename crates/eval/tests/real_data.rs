@@ -3,10 +3,8 @@
 
 use std::path::{Path, PathBuf};
 
-use vpr_eval::{
-    agreement, evaluate, from_positions, from_positions_multi, import, EvalConfig, Format, MetricsConfig, Positives,
-    TruthSource, TruthUsed,
-};
+use vpr_dataset::{agreement, from_positions, from_positions_multi, import, Format, Positives, TruthSource, TruthUsed};
+use vpr_eval::{evaluate, EvalConfig, MetricsConfig};
 use vpr_geo::within_radius;
 
 fn data(rel: &str) -> PathBuf {
@@ -15,7 +13,7 @@ fn data(rel: &str) -> PathBuf {
 
 /// A "GPS oracle" ranking: database images ordered by distance to the query (ties by index),
 /// the first `k` within `reach`.
-fn oracle(ds: &vpr_eval::Dataset, reach: f64, k: usize) -> Vec<Vec<usize>> {
+fn oracle(ds: &vpr_dataset::Dataset, reach: f64, k: usize) -> Vec<Vec<usize>> {
     let db: Vec<_> = ds.db.iter().map(|i| i.position.unwrap()).collect();
     let q: Vec<_> = ds.queries.iter().map(|i| i.position.unwrap()).collect();
     let near = within_radius(&db, &q, reach).unwrap();

@@ -44,22 +44,7 @@ impl Default for EstimateConfig {
     }
 }
 
-/// The estimated position of a query.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct Estimate {
-    pub lat: f64,
-    pub lon: f64,
-    /// About two standard deviations of the winning cluster around the estimate (metres).
-    pub radius_m: f64,
-    /// Share of the total score weight that the winning cluster holds, in (0, 1].
-    pub confidence: f64,
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub heading_deg: Option<f64>,
-    /// Number of candidates in the winning cluster.
-    pub support: usize,
-    /// Indices (into the input slice) of the winning cluster's members, best score first.
-    pub members: Vec<usize>,
-}
+pub use vpr_core::Estimate;
 
 /// Estimates the query position from its candidates; `None` when no candidate has a valid
 /// position. Candidates with a non-finite score are ignored. A candidate without a valid position

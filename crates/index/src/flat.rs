@@ -12,9 +12,12 @@
 //! scratch before the product, so scores are exact for the stored f16 values).
 
 use crate::topk::{Hit, TopK};
+pub use vpr_linalg::gemm::{dot, l2sq, matmul_abt, par_matmul_abt};
 use crate::Metric;
 use half::f16;
-use half::slice::HalfFloatSliceExt;
+use half::slice::{HalfBitsSliceExt, HalfFloatSliceExt};
+use std::sync::Arc;
+use crate::segfile::SegFile;
 use rayon::prelude::*;
 use std::cell::RefCell;
 
@@ -31,36 +34,70 @@ thread_local! {
     static WIDENED: RefCell<Vec<f32>> = const { RefCell::new(Vec::new()) };
 }
 
-/// How database vectors are held in memory.
-#[derive(Clone, Debug)]
-pub enum Storage {
+/// Rows of stored vectors that are contiguous in memory.
+#[derive(Clone)]
+pub enum Chunk {
     F32(Vec<f32>),
     F16(Vec<f16>),
+    /// A committed segment file of the index directory, served straight from its memory map
+    /// (f16 bits or f32): opening an index copies nothing.
+    Mapped { file: Arc<SegFile>, f16: bool },
 }
 
-impl Storage {
+/// A borrowed view of one chunk.
+#[derive(Clone, Copy)]
+pub enum Rows<'a> {
+    F32(&'a [f32]),
+    F16(&'a [f16]),
+}
+
+impl Rows<'_> {
     fn len(&self) -> usize {
         match self {
-            Storage::F32(v) => v.len(),
-            Storage::F16(v) => v.len(),
+            Rows::F32(v) => v.len(),
+            Rows::F16(v) => v.len(),
         }
     }
 }
 
-/// An exact index: stored vectors plus, for L2, their squared norms.
+impl Chunk {
+    fn rows(&self) -> Rows<'_> {
+        match self {
+            Chunk::F32(v) => Rows::F32(v),
+            Chunk::F16(v) => Rows::F16(v),
+            // Both checked when the file was opened (kind, length, alignment).
+            Chunk::Mapped { file, f16: true } => Rows::F16(file.u16s().map(|b| b.reinterpret_cast::<f16>()).unwrap_or(&[])),
+            Chunk::Mapped { file, f16: false } => Rows::F32(file.f32s().unwrap_or(&[])),
+        }
+    }
+}
+
+impl std::fmt::Debug for Chunk {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Chunk::F32(v) => write!(f, "F32({} values)", v.len()),
+            Chunk::F16(v) => write!(f, "F16({} values)", v.len()),
+            Chunk::Mapped { file, f16 } => write!(f, "Mapped({}, f16: {f16})", file.path.display()),
+        }
+    }
+}
+
+/// An exact index: stored vectors (in chunks) plus, for L2, their squared norms.
 #[derive(Clone, Debug)]
 pub struct FlatIndex {
     d: usize,
     metric: Metric,
-    storage: Storage,
+    f16: bool,
+    chunks: Vec<Chunk>,
+    /// First row of each chunk, and the total at the end (`starts.len() == chunks.len() + 1`).
+    starts: Vec<usize>,
     /// Squared norms of the stored vectors (L2 only): ||q - x||^2 = ||q||^2 + ||x||^2 - 2 q.x.
     norms: Vec<f32>,
 }
 
 impl FlatIndex {
     pub fn new(d: usize, metric: Metric, f16_storage: bool) -> Self {
-        let storage = if f16_storage { Storage::F16(Vec::new()) } else { Storage::F32(Vec::new()) };
-        FlatIndex { d, metric, storage, norms: Vec::new() }
+        FlatIndex { d, metric, f16: f16_storage, chunks: Vec::new(), starts: vec![0], norms: Vec::new() }
     }
 
     /// Builds an f32 index over `vectors` (row-major, n x d).
@@ -68,6 +105,29 @@ impl FlatIndex {
         let mut f = FlatIndex::new(d, metric, false);
         f.add(vectors);
         f
+    }
+
+    /// An index over committed segment files, served from their memory maps (no copy). Every
+    /// file must hold f16 vectors when `f16`, f32 otherwise, of dimension `d`.
+    pub fn mapped(d: usize, metric: Metric, f16: bool, files: Vec<Arc<SegFile>>) -> Self {
+        let mut f = FlatIndex::new(d, metric, f16);
+        for file in files {
+            f.push_chunk(Chunk::Mapped { file, f16 });
+        }
+        f
+    }
+
+    fn push_chunk(&mut self, c: Chunk) {
+        let rows = c.rows().len() / self.d.max(1);
+        let first = *self.starts.last().expect("starts is never empty");
+        self.chunks.push(c);
+        self.starts.push(first + rows);
+        if self.metric == Metric::L2 {
+            for i in first..first + rows {
+                let row = self.row_f32(i);
+                self.norms.push(dot(&row, &row));
+            }
+        }
     }
 
     pub fn dim(&self) -> usize {
@@ -79,19 +139,39 @@ impl FlatIndex {
     }
 
     pub fn len(&self) -> usize {
-        self.storage.len().checked_div(self.d).unwrap_or(0)
+        *self.starts.last().expect("starts is never empty")
     }
 
     pub fn is_empty(&self) -> bool {
         self.len() == 0
     }
 
-    pub fn storage(&self) -> &Storage {
-        &self.storage
+    pub fn is_f16(&self) -> bool {
+        self.f16
     }
 
-    pub fn is_f16(&self) -> bool {
-        matches!(self.storage, Storage::F16(_))
+    /// Every stored value in row order, as f32 (for serialisation).
+    pub fn values_f32(&self) -> Vec<f32> {
+        let mut out = Vec::with_capacity(self.len() * self.d);
+        for c in &self.chunks {
+            match c.rows() {
+                Rows::F32(v) => out.extend_from_slice(v),
+                Rows::F16(v) => out.extend(v.iter().map(|x| x.to_f32())),
+            }
+        }
+        out
+    }
+
+    /// Every stored value in row order, as f16 bits (for serialisation of FlatF16).
+    pub fn values_f16_bits(&self) -> Vec<u16> {
+        let mut out = Vec::with_capacity(self.len() * self.d);
+        for c in &self.chunks {
+            match c.rows() {
+                Rows::F32(v) => out.extend(v.iter().map(|&x| f16::from_f32(x).to_bits())),
+                Rows::F16(v) => out.extend(v.iter().map(|x| x.to_bits())),
+            }
+        }
+        out
     }
 
     /// Bytes of vector storage per database item.
@@ -102,37 +182,28 @@ impl FlatIndex {
     /// Appends row-major vectors (a multiple of `d` values).
     pub fn add(&mut self, vectors: &[f32]) {
         assert_eq!(vectors.len() % self.d.max(1), 0, "vector data is not a multiple of the dimension");
-        let start = self.storage.len();
-        match &mut self.storage {
-            Storage::F32(v) => v.extend_from_slice(vectors),
-            Storage::F16(v) => v.extend(vectors.iter().map(|&x| f16::from_f32(x))),
+        if vectors.is_empty() {
+            return;
         }
-        if self.metric == Metric::L2 {
-            for i in (start / self.d)..self.len() {
-                let row = self.row_f32(i);
-                self.norms.push(dot(&row, &row));
-            }
-        }
+        let c = if self.f16 { Chunk::F16(vectors.iter().map(|&x| f16::from_f32(x)).collect()) } else { Chunk::F32(vectors.to_vec()) };
+        self.push_chunk(c);
     }
 
-    /// Rebuilds an index from stored parts (used when loading from disk).
-    pub fn from_storage(d: usize, metric: Metric, storage: Storage) -> Self {
-        let mut f = FlatIndex { d, metric, storage, norms: Vec::new() };
-        if metric == Metric::L2 {
-            f.norms = (0..f.len()).map(|i| {
-                let r = f.row_f32(i);
-                dot(&r, &r)
-            }).collect();
-        }
+    /// Rebuilds an index from stored values (used when loading from disk).
+    pub fn from_values(d: usize, metric: Metric, chunk: Chunk) -> Self {
+        let f16 = matches!(chunk.rows(), Rows::F16(_));
+        let mut f = FlatIndex::new(d, metric, f16);
+        f.push_chunk(chunk);
         f
     }
 
     /// One stored vector, widened to f32.
     pub fn row_f32(&self, i: usize) -> Vec<f32> {
-        let r = i * self.d..(i + 1) * self.d;
-        match &self.storage {
-            Storage::F32(v) => v[r].to_vec(),
-            Storage::F16(v) => v[r].iter().map(|x| x.to_f32()).collect(),
+        let c = self.starts.partition_point(|&s| s <= i) - 1;
+        let r = (i - self.starts[c]) * self.d..(i - self.starts[c] + 1) * self.d;
+        match self.chunks[c].rows() {
+            Rows::F32(v) => v[r].to_vec(),
+            Rows::F16(v) => v[r].iter().map(|x| x.to_f32()).collect(),
         }
     }
 
@@ -148,12 +219,17 @@ impl FlatIndex {
         let d = self.d;
         assert_eq!(queries.len() % d.max(1), 0, "query data is not a multiple of the dimension");
         let nq = queries.len().checked_div(d).unwrap_or(0);
-        let n = self.len();
         if nq == 0 {
             return Vec::new();
         }
         let br = self.block_rows();
-        let blocks: Vec<(usize, usize)> = (0..n).step_by(br).map(|s| (s, (s + br).min(n))).collect();
+        // Blocks never cross a chunk: each is one contiguous slice.
+        let blocks: Vec<(usize, usize)> = (0..self.chunks.len())
+            .flat_map(|c| {
+                let (s0, s1) = (self.starts[c], self.starts[c + 1]);
+                (s0..s1).step_by(br).map(move |s| (s, (s + br).min(s1)))
+            })
+            .collect();
         let threads = rayon::current_num_threads();
         let mut out: Vec<Vec<Hit>> = if nq >= threads * 32 {
             // Many queries: each thread takes query chunks and streams the whole database.
@@ -210,11 +286,13 @@ impl FlatIndex {
         let rows = end - start;
         WIDENED.with(|wide| {
             let mut wide = wide.borrow_mut();
-            let block: &[f32] = match &self.storage {
-                Storage::F32(v) => &v[start * d..end * d],
-                Storage::F16(v) => {
+            let c = self.starts.partition_point(|&s| s <= start) - 1;
+            let (a, b) = ((start - self.starts[c]) * d, (end - self.starts[c]) * d);
+            let block: &[f32] = match self.chunks[c].rows() {
+                Rows::F32(v) => &v[a..b],
+                Rows::F16(v) => {
                     wide.resize(rows * d, 0.0);
-                    v[start * d..end * d].convert_to_f32_slice(&mut wide[..rows * d]);
+                    v[a..b].convert_to_f32_slice(&mut wide[..rows * d]);
                     &wide[..rows * d]
                 }
             };
@@ -241,65 +319,8 @@ impl FlatIndex {
     }
 }
 
-/// `out (m x n) = beta * a (m x k) * b(n x k)^T`, all row-major, single-threaded (callers parallelise).
-pub fn matmul_abt(a: &[f32], b: &[f32], m: usize, n: usize, k: usize, beta: f32, out: &mut [f32]) {
-    assert!(a.len() >= m * k && b.len() >= n * k && out.len() >= m * n, "matmul operand sizes");
-    if m == 0 || n == 0 {
-        return;
-    }
-    if k == 0 {
-        out[..m * n].fill(0.0);
-        return;
-    }
-    // SAFETY: the asserts above bound every index gemm touches: dst is m x n with row stride n,
-    // lhs is m x k with row stride k, rhs is b viewed as k x n (column j = row j of b).
-    unsafe {
-        gemm::gemm(
-            m,
-            n,
-            k,
-            out.as_mut_ptr(),
-            1,
-            n as isize,
-            false,
-            a.as_ptr(),
-            1,
-            k as isize,
-            b.as_ptr(),
-            k as isize,
-            1,
-            0.0,
-            beta,
-            false,
-            false,
-            false,
-            gemm::Parallelism::None,
-        );
-    }
-}
 
-/// `out = a * b^T` multi-threaded over row chunks of `a` (for large one-off products).
-pub fn par_matmul_abt(a: &[f32], b: &[f32], m: usize, n: usize, k: usize, out: &mut [f32]) {
-    let rows = 64usize;
-    out[..m * n].par_chunks_mut(rows * n).zip(a[..m * k].par_chunks(rows * k)).for_each(|(o, a)| {
-        matmul_abt(a, b, a.len() / k.max(1), n, k, 1.0, o);
-    });
-}
 
-/// Dot product with several accumulators so the compiler can vectorise it.
-#[inline]
-pub fn dot(a: &[f32], b: &[f32]) -> f32 {
-    let mut acc = [0.0f32; 8];
-    let ca = a.chunks_exact(8);
-    let cb = b.chunks_exact(8);
-    let tail: f32 = ca.remainder().iter().zip(cb.remainder()).map(|(x, y)| x * y).sum();
-    for (x, y) in ca.zip(cb) {
-        for i in 0..8 {
-            acc[i] += x[i] * y[i];
-        }
-    }
-    acc.iter().sum::<f32>() + tail
-}
 
 /// Re-scores a shortlist exactly from full vectors (`vecs`, row-major by id); the best `k`.
 pub fn rerank_exact(q: &[f32], shortlist: &[Hit], vecs: &[f32], d: usize, metric: Metric, k: usize) -> Vec<Hit> {
@@ -315,21 +336,6 @@ pub fn rerank_exact(q: &[f32], shortlist: &[Hit], vecs: &[f32], d: usize, metric
     exact.into_sorted()
 }
 
-/// Squared Euclidean distance.
-#[inline]
-pub fn l2sq(a: &[f32], b: &[f32]) -> f32 {
-    let mut acc = [0.0f32; 8];
-    let ca = a.chunks_exact(8);
-    let cb = b.chunks_exact(8);
-    let tail: f32 = ca.remainder().iter().zip(cb.remainder()).map(|(x, y)| (x - y) * (x - y)).sum();
-    for (x, y) in ca.zip(cb) {
-        for i in 0..8 {
-            let t = x[i] - y[i];
-            acc[i] += t * t;
-        }
-    }
-    acc.iter().sum::<f32>() + tail
-}
 
 #[cfg(test)]
 mod tests {

@@ -5,7 +5,7 @@
 //! branch on index kinds. Ids are the 0-based positions of vectors in insertion order.
 
 use crate::factory::{Codec, IndexSpec};
-use crate::flat::{rerank_exact, FlatIndex, Storage};
+use crate::flat::{rerank_exact, Chunk, FlatIndex};
 use crate::ivf::{InvList, IvfIndex, ListCodec};
 use crate::pq::{Opq, PqIndex, ProductQuantizer};
 use crate::topk::Hit;
@@ -32,7 +32,7 @@ impl SearchParams {
 }
 
 #[derive(Clone, Debug)]
-enum Kind {
+enum Structure {
     Flat(FlatIndex),
     Pq { pq: PqIndex, refine: Option<Vec<f32>> },
     Ivf(IvfIndex),
@@ -45,7 +45,7 @@ pub struct Index {
     metric: Metric,
     d: usize,
     opq: Option<Opq>,
-    kind: Kind,
+    structure: Structure,
 }
 
 /// Row-major contiguous data of a 2-D view (copied only if the view is not standard layout).
@@ -84,19 +84,31 @@ impl Index {
             None => train,
         };
         let kind = match (spec.ivf, spec.codec) {
-            (None, Codec::Flat) => Kind::Flat(FlatIndex::new(d, metric, false)),
-            (None, Codec::FlatF16) => Kind::Flat(FlatIndex::new(d, metric, true)),
+            (None, Codec::Flat) => Structure::Flat(FlatIndex::new(d, metric, false)),
+            (None, Codec::FlatF16) => Structure::Flat(FlatIndex::new(d, metric, true)),
             (None, Codec::Pq { m }) => {
                 let pq = ProductQuantizer::train(train, d, m, seed, 20).context("training PQ")?;
-                Kind::Pq { pq: PqIndex { metric, pq, codes: Vec::new() }, refine: spec.refine.then(Vec::new) }
+                Structure::Pq { pq: PqIndex { metric, pq, codes: Vec::new() }, refine: spec.refine.then(Vec::new) }
             }
             (Some(nlist), codec) => {
                 let m = spec.pq_m();
                 ensure!(codec != Codec::FlatF16, "IVF with FlatF16 lists is not supported");
-                Kind::Ivf(IvfIndex::train(train, d, metric, nlist, m, spec.refine, seed).context("training IVF")?)
+                Structure::Ivf(IvfIndex::train(train, d, metric, nlist, m, spec.refine, seed).context("training IVF")?)
             }
         };
-        Ok(Index { spec, metric, d, opq, kind })
+        Ok(Index { spec, metric, d, opq, structure: kind })
+    }
+
+    /// An exact (`Flat` / `FlatF16`) index over committed segment files, served from their memory
+    /// maps: nothing is copied or converted, so opening a city-sized index costs no memory beyond
+    /// the page cache.
+    pub fn flat_mapped(spec: IndexSpec, metric: Metric, d: usize, files: Vec<std::sync::Arc<crate::segfile::SegFile>>) -> Result<Index> {
+        let f16 = match (spec.ivf, spec.opq, spec.codec) {
+            (None, None, Codec::Flat) => false,
+            (None, None, Codec::FlatF16) => true,
+            _ => bail!("{spec} is not an exact index; it cannot be served from the segment files"),
+        };
+        Ok(Index { spec, metric, d, opq: None, structure: Structure::Flat(FlatIndex::mapped(d, metric, f16, files)) })
     }
 
     pub fn spec(&self) -> IndexSpec {
@@ -116,10 +128,10 @@ impl Index {
     }
 
     pub fn len(&self) -> usize {
-        match &self.kind {
-            Kind::Flat(f) => f.len(),
-            Kind::Pq { pq, .. } => pq.len(),
-            Kind::Ivf(i) => i.ntotal,
+        match &self.structure {
+            Structure::Flat(f) => f.len(),
+            Structure::Pq { pq, .. } => pq.len(),
+            Structure::Ivf(i) => i.ntotal,
         }
     }
 
@@ -129,10 +141,10 @@ impl Index {
 
     /// Memory per stored vector, in bytes (codes, ids and re-ranking vectors; not quantisers).
     pub fn bytes_per_vector(&self) -> usize {
-        match &self.kind {
-            Kind::Flat(f) => f.bytes_per_vector(),
-            Kind::Pq { pq, refine } => pq.pq.m + if refine.is_some() { 4 * self.d } else { 0 },
-            Kind::Ivf(i) => i.bytes_per_vector(),
+        match &self.structure {
+            Structure::Flat(f) => f.bytes_per_vector(),
+            Structure::Pq { pq, refine } => pq.pq.m + if refine.is_some() { 4 * self.d } else { 0 },
+            Structure::Ivf(i) => i.bytes_per_vector(),
         }
     }
 
@@ -145,15 +157,15 @@ impl Index {
             Some(o) => Cow::Owned(o.apply(&x)),
             None => x,
         };
-        match &mut self.kind {
-            Kind::Flat(f) => f.add(&x),
-            Kind::Pq { pq, refine } => {
+        match &mut self.structure {
+            Structure::Flat(f) => f.add(&x),
+            Structure::Pq { pq, refine } => {
                 pq.codes.extend(pq.pq.encode(&x));
                 if let Some(r) = refine {
                     r.extend_from_slice(&x);
                 }
             }
-            Kind::Ivf(i) => i.add(&x),
+            Structure::Ivf(i) => i.add(&x),
         }
         Ok(())
     }
@@ -166,7 +178,7 @@ impl Index {
 
     pub fn search_with(&self, queries: ArrayView2<f32>, k: usize, params: SearchParams) -> Result<(Array2<f32>, Array2<i64>)> {
         ensure!(queries.ncols() == self.d, "{}-dimensional queries against a {}-dimensional index", queries.ncols(), self.d);
-        let hits = self.search_hits(&rows(&queries), k, params);
+        let hits = self.search_hits(&rows(&queries), k, params)?;
         let nq = queries.nrows();
         let mut scores = Array2::from_elem((nq, k), self.metric.missing());
         let mut ids = Array2::from_elem((nq, k), -1i64);
@@ -179,21 +191,28 @@ impl Index {
         Ok((scores, ids))
     }
 
-    /// Search on row-major query data, returning internal (higher is better) hits.
-    pub fn search_hits(&self, queries: &[f32], k: usize, params: SearchParams) -> Vec<Vec<Hit>> {
+    /// Search on row-major query data, returning internal (higher is better) hits. Query data
+    /// that is not a whole number of `dim()`-long rows (a query of the wrong dimension) is an error.
+    pub fn search_hits(&self, queries: &[f32], k: usize, params: SearchParams) -> Result<Vec<Vec<Hit>>> {
+        ensure!(
+            self.d > 0 && queries.len().is_multiple_of(self.d),
+            "query data of length {} is not a whole number of {}-dimensional vectors (a query of the wrong dimension?)",
+            queries.len(),
+            self.d
+        );
         let q: Cow<[f32]> = match &self.opq {
             Some(o) => Cow::Owned(o.apply(queries)),
             None => Cow::Borrowed(queries),
         };
-        match &self.kind {
-            Kind::Flat(f) => f.search(&q, k),
-            Kind::Pq { pq, refine: None } => pq.search(&q, k),
-            Kind::Pq { pq, refine: Some(vecs) } => {
+        Ok(match &self.structure {
+            Structure::Flat(f) => f.search(&q, k),
+            Structure::Pq { pq, refine: None } => pq.search(&q, k),
+            Structure::Pq { pq, refine: Some(vecs) } => {
                 let short = pq.search(&q, params.rerank.max(k));
                 q.par_chunks(self.d).zip(&short).map(|(qq, s)| rerank_exact(qq, s, vecs, self.d, self.metric, k)).collect()
             }
-            Kind::Ivf(i) => i.search(&q, k, params.nprobe, params.rerank),
-        }
+            Structure::Ivf(i) => i.search(&q, k, params.nprobe, params.rerank),
+        })
     }
 
     /// Serialises the whole index (quantisers, codes, vectors) to bytes.
@@ -220,17 +239,15 @@ impl Index {
             }
             None => w.u64(0),
         };
-        match &self.kind {
-            Kind::Flat(f) => match f.storage() {
-                Storage::F32(v) => w.f32s(v),
-                Storage::F16(v) => w.u16s(&v.iter().map(|x| x.to_bits()).collect::<Vec<_>>()),
-            },
-            Kind::Pq { pq, refine } => {
+        match &self.structure {
+            Structure::Flat(f) if f.is_f16() => w.u16s(&f.values_f16_bits()),
+            Structure::Flat(f) => w.f32s(&f.values_f32()),
+            Structure::Pq { pq, refine } => {
                 pq_out(&mut w, &pq.pq);
                 w.bytes(&pq.codes);
                 opt_f32s(&mut w, refine);
             }
-            Kind::Ivf(ivf) => {
+            Structure::Ivf(ivf) => {
                 w.f32s(&ivf.centroids);
                 match &ivf.codec {
                     ListCodec::Flat => w.u64(0),
@@ -270,15 +287,15 @@ impl Index {
         };
         let opt_f32s = |r: &mut Reader| -> Result<Option<Vec<f32>>> { Ok(if r.u64()? == 1 { Some(r.f32s()?) } else { None }) };
         let kind = match (spec.ivf, spec.codec) {
-            (None, Codec::Flat) => Kind::Flat(FlatIndex::from_storage(d, metric, Storage::F32(r.f32s()?))),
+            (None, Codec::Flat) => Structure::Flat(FlatIndex::from_values(d, metric, Chunk::F32(r.f32s()?))),
             (None, Codec::FlatF16) => {
-                Kind::Flat(FlatIndex::from_storage(d, metric, Storage::F16(r.u16s()?.into_iter().map(f16::from_bits).collect())))
+                Structure::Flat(FlatIndex::from_values(d, metric, Chunk::F16(r.u16s()?.into_iter().map(f16::from_bits).collect())))
             }
             (None, Codec::Pq { .. }) => {
                 let pq = pq_in(&mut r)?;
                 let codes = r.bytes()?;
                 let refine = opt_f32s(&mut r)?;
-                Kind::Pq { pq: PqIndex { metric, pq, codes }, refine }
+                Structure::Pq { pq: PqIndex { metric, pq, codes }, refine }
             }
             (Some(_), _) => {
                 let centroids = r.f32s()?;
@@ -296,11 +313,11 @@ impl Index {
                 ivf.ntotal = ntotal;
                 let members: usize = ivf.lists.iter().map(|l| l.ids.len()).sum();
                 ensure!(members == ntotal, "{what}: lists hold {members} ids, header says {ntotal}");
-                Kind::Ivf(ivf)
+                Structure::Ivf(ivf)
             }
         };
         ensure!(r.b.is_empty(), "{what}: {} trailing bytes", r.b.len());
-        let index = Index { spec, metric, d, opq, kind };
+        let index = Index { spec, metric, d, opq, structure: kind };
         Ok(index)
     }
 }
@@ -396,6 +413,21 @@ mod tests {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
         let centres: Vec<f32> = (0..40 * d).map(|_| rng.random_range(-1.0f32..1.0)).collect();
         Array2::from_shape_fn((n, d), |(i, t)| centres[(i % 40) * d + t] + 0.3 * rng.random_range(-1.0f32..1.0))
+    }
+
+    /// A query of the wrong dimension is an error from every entry point, never a panic.
+    #[test]
+    fn wrong_query_dimension_is_an_error() {
+        let x = clustered(300, 8, 1);
+        for f in ["Flat", "FlatF16", "PQ4", "IVF4,PQ4+R"] {
+            let idx = Index::build(f, x.view(), Metric::L2, 0).unwrap();
+            let err = idx.search_hits(&[0.5; 7], 3, SearchParams::new(2)).unwrap_err().to_string();
+            assert!(err.contains("8-dimensional"), "{f}: {err}");
+            assert!(idx.search(Array2::<f32>::zeros((2, 5)).view(), 3, 2).is_err(), "{f}");
+            if !f.starts_with("PQ") {
+                assert_eq!(idx.search_hits(&x.row(3).to_vec(), 1, SearchParams::new(4)).unwrap()[0][0].id, 3, "{f}");
+            }
+        }
     }
 
     #[test]

@@ -7,8 +7,8 @@
 //! finely than coding x itself. With `+R`, a shortlist ranked by PQ is re-scored exactly from
 //! stored full vectors, recovering most of the recall lost to compression.
 
-use crate::flat::{dot, l2sq, rerank_exact, FlatIndex};
-use crate::kmeans::KMeans;
+use crate::flat::{rerank_exact, FlatIndex};
+use vpr_linalg::gemm::{dot, l2sq};
 use crate::pq::{scan_codes, ProductQuantizer};
 use crate::topk::{Hit, TopK};
 use crate::Metric;
@@ -52,11 +52,8 @@ pub const TRAIN_POINTS_PER_LIST: usize = 64;
 impl IvfIndex {
     /// Trains the coarse quantiser (and the residual PQ if `pq_m` is given) on `train`.
     pub fn train(train: &[f32], d: usize, metric: Metric, nlist: usize, pq_m: Option<usize>, refine: bool, seed: u64) -> Result<Self> {
-        let mut km = KMeans::new(nlist, seed);
-        km.max_points_per_centroid = TRAIN_POINTS_PER_LIST;
-        km.iters = 10;
-        km.spherical = metric == Metric::InnerProduct;
-        let centroids = km.train(train, d)?;
+        let spherical = metric == Metric::InnerProduct;
+        let centroids = crate::quantizer::kmeans(train, d, nlist, 10, seed, Some(TRAIN_POINTS_PER_LIST), spherical)?;
         let quantizer = FlatIndex::from_vectors(d, metric, &centroids);
         let codec = match pq_m {
             None => ListCodec::Flat,

@@ -8,21 +8,20 @@
 //! Scores follow FAISS conventions: inner product (higher is better) or squared L2 distance (lower
 //! is better); missing results have id `-1`.
 
-pub mod bench;
 pub mod factory;
 pub mod flat;
 pub mod index;
 pub mod ivf;
-pub mod kmeans;
-pub mod linalg;
 pub mod pq;
+mod quantizer;
 pub mod segfile;
 pub mod store;
 pub mod topk;
 
 pub use factory::IndexSpec;
 pub use index::{Index, SearchParams};
-pub use store::{IndexReader, IndexWriter, ItemMeta, ModelRecord};
+pub use store::{IndexReader, IndexWriter, ModelRecord};
+pub use vpr_core::{Hit, ItemId, Place};
 
 use serde::{Deserialize, Serialize};
 

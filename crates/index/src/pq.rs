@@ -7,9 +7,8 @@
 //! multiply-adds. OPQ ([`Opq`]) first rotates the space so that the sub-spaces carry balanced,
 //! less correlated energy, which lowers quantisation error for the same code size.
 
-use crate::flat::{dot, l2sq, matmul_abt, par_matmul_abt};
-use crate::kmeans::KMeans;
-use crate::linalg::{at_b, polar_orthogonal};
+use vpr_linalg::gemm::{dot, l2sq, matmul_abt, par_matmul_abt};
+use vpr_linalg::procrustes::{at_b, polar_orthogonal};
 use crate::topk::{Hit, TopK};
 use crate::Metric;
 use anyhow::{ensure, Result};
@@ -41,9 +40,7 @@ impl ProductQuantizer {
             .into_par_iter()
             .map(|j| {
                 let sub: Vec<f32> = data.chunks_exact(d).flat_map(|r| r[j * dsub..(j + 1) * dsub].iter().copied()).collect();
-                let mut km = KMeans::new(KSUB, seed.wrapping_add(j as u64 * 7919));
-                km.iters = iters;
-                km.train(&sub, dsub)
+                crate::quantizer::kmeans(&sub, dsub, KSUB, iters, seed.wrapping_add(j as u64 * 7919), Some(256), false)
             })
             .collect();
         let mut centroids = Vec::with_capacity(m * KSUB * dsub);
@@ -294,7 +291,7 @@ mod tests {
         let mut x = vec![0.0; n * d];
         matmul_abt(&z, &mix, n, d, d, 1.0, &mut x);
         let opq = Opq::train(&x, d, m, 7, 4).unwrap();
-        let rt = crate::linalg::at_b(&opq.rot, &opq.rot, d, d, d);
+        let rt = at_b(&opq.rot, &opq.rot, d, d, d);
         for i in 0..d {
             assert!((rt[i * d + i] - 1.0).abs() < 1e-3);
         }

@@ -1,6 +1,6 @@
 //! Checksummed, immutable files: the unit of storage in an index directory.
 //!
-//! Every file the store writes (vectors, ids, item metadata, serialised indexes) is one header
+//! Every file the store writes (vectors, item metadata, serialised indexes) is one header
 //! followed by one payload. The header records what the file is (kind), the format version, the
 //! shape (dims x count), the exact payload length and a CRC-32 of the payload, so a truncated or
 //! corrupted file is detected on open and reported by name instead of yielding wrong neighbours.
@@ -23,7 +23,7 @@ pub const HEADER_LEN: usize = 40;
 pub struct Header {
     pub kind: [u8; 4],
     pub version: u32,
-    /// Values per item (vector dimension; 1 for ids; 0 for opaque payloads).
+    /// Values per item (vector dimension; 0 for opaque payloads).
     pub dims: u32,
     /// CRC-32 (IEEE) of the payload.
     pub crc32: u32,
@@ -67,6 +67,27 @@ pub fn write(path: &Path, kind: [u8; 4], dims: u32, count: u64, payload: &[u8]) 
     bytes.extend_from_slice(&header.to_bytes());
     bytes.extend_from_slice(payload);
     vpr_data::write_atomic(path, &bytes).with_context(|| format!("writing {}", path.display()))?;
+    Ok(header)
+}
+
+/// Writes a segment file whose payload is the concatenation of `parts`, streaming (merging
+/// segments of a city must not build gigabytes in memory); atomic like [`write`].
+pub fn write_parts(path: &Path, kind: [u8; 4], dims: u32, count: u64, parts: &[&[u8]]) -> Result<Header> {
+    let mut crc = crc32fast::Hasher::new();
+    let mut len = 0u64;
+    for p in parts {
+        crc.update(p);
+        len += p.len() as u64;
+    }
+    let header = Header { kind, version: VERSION, dims, crc32: crc.finalize(), count, payload_len: len };
+    vpr_data::write_atomic_with(path, true, |w| {
+        w.write_all(&header.to_bytes())?;
+        for p in parts {
+            w.write_all(p)?;
+        }
+        Ok(())
+    })
+    .with_context(|| format!("writing {}", path.display()))?;
     Ok(header)
 }
 
@@ -114,10 +135,6 @@ impl SegFile {
         self.typed::<u16>()
     }
 
-    pub fn u64s(&self) -> Result<&[u64]> {
-        self.typed::<u64>()
-    }
-
     fn typed<T: Plain>(&self) -> Result<&[T]> {
         let p = self.payload();
         ensure!(p.len().is_multiple_of(std::mem::size_of::<T>()), "{}: payload length {} is not a multiple of {}", self.path.display(), p.len(), std::mem::size_of::<T>());
@@ -133,17 +150,12 @@ impl SegFile {
 trait Plain: Copy {}
 impl Plain for f32 {}
 impl Plain for u16 {}
-impl Plain for u64 {}
 
 #[cfg(not(target_endian = "little"))]
 compile_error!("segment files are read zero-copy and assume a little-endian machine");
 
 /// Little-endian bytes of a slice of numbers.
 pub fn le_bytes_f32(v: &[f32]) -> Vec<u8> {
-    v.iter().flat_map(|x| x.to_le_bytes()).collect()
-}
-
-pub fn le_bytes_u64(v: &[u64]) -> Vec<u8> {
     v.iter().flat_map(|x| x.to_le_bytes()).collect()
 }
 

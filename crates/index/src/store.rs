@@ -11,8 +11,7 @@
 //! ```text
 //! dir/meta.json             factory, metric, dim, model record, segments, trained index
 //! dir/seg-000001.vec        vectors (f32, or f16 for FlatF16), count x dim
-//! dir/seg-000001.ids        u64 ordinal ids (position in the index), count
-//! dir/seg-000001.items      JSON array of ItemMeta, count
+//! dir/seg-000001.items      JSON array of Place (id, path, position, heading), count
 //! dir/index-000004.idx      a trained, serialised Index covering the first `covers` items
 //! ```
 //!
@@ -23,40 +22,42 @@ use crate::factory::{Codec, IndexSpec};
 use crate::index::Index;
 use crate::segfile::{self, SegFile};
 use crate::Metric;
+use vpr_core::Place;
 use anyhow::{bail, ensure, Context, Result};
 use half::f16;
 use ndarray::{Array2, ArrayView2};
 use serde::{Deserialize, Serialize};
 use std::collections::HashSet;
+use std::sync::Arc;
 use std::path::{Path, PathBuf};
 
 pub const META_FILE: &str = "meta.json";
 pub const META_FORMAT: &str = "vpr-index";
-pub const META_VERSION: u32 = 1;
+/// Version 2: no per-segment `.ids` files (a segment's ordinals are `first..first + count`),
+/// typed storage, `heading_deg`. Version 1 directories are read (their `.ids` files are kept until
+/// a merge rewrites the segment).
+pub const META_VERSION: u32 = 2;
 
 const KIND_F32: [u8; 4] = *b"VF32";
 const KIND_F16: [u8; 4] = *b"VF16";
-const KIND_IDS: [u8; 4] = *b"IDS8";
 const KIND_ITEMS: [u8; 4] = *b"ITEM";
 const KIND_INDEX: [u8; 4] = *b"INDX";
 
-/// Caller-supplied metadata of one database item.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct ItemMeta {
-    /// Stable item id, e.g. `"<panorama>_<yaw>"`.
-    pub id: String,
-    /// Image path (as given by the caller).
-    pub path: String,
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub lat: Option<f64>,
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub lon: Option<f64>,
-    /// Camera heading in degrees.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub heading: Option<f64>,
-    /// Frame number, for sequence databases (a traverse without GPS).
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub frame: Option<i64>,
+/// How segment vectors are stored.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Storage {
+    F32,
+    F16,
+}
+
+impl Storage {
+    fn kind(self) -> [u8; 4] {
+        match self {
+            Storage::F32 => KIND_F32,
+            Storage::F16 => KIND_F16,
+        }
+    }
 }
 
 /// The model artefact that produced the descriptors: an opaque JSON record and its sha256.
@@ -82,7 +83,10 @@ pub struct SegmentMeta {
     /// Ordinal id of the first item in this segment.
     pub first: u64,
     pub vectors: FileRef,
-    pub ids: FileRef,
+    /// Index format 1 wrote the ordinals of each segment to a file; they always equal
+    /// `first..first + count`, so format 2 writes none.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub ids: Option<FileRef>,
     pub items: FileRef,
 }
 
@@ -102,8 +106,8 @@ pub struct Meta {
     pub factory: String,
     pub metric: Metric,
     pub dim: usize,
-    /// "f32" or "f16": how segment vectors are stored.
-    pub storage: String,
+    /// How segment vectors are stored.
+    pub storage: Storage,
     pub model: ModelRecord,
     pub segments: Vec<SegmentMeta>,
     pub trained: Option<TrainedMeta>,
@@ -122,7 +126,7 @@ impl Meta {
 
     fn referenced(&self) -> HashSet<String> {
         let mut s: HashSet<String> =
-            self.segments.iter().flat_map(|g| [g.vectors.file.clone(), g.ids.file.clone(), g.items.file.clone()]).collect();
+            self.segments.iter().flat_map(|g| [Some(&g.vectors), g.ids.as_ref(), Some(&g.items)]).flatten().map(|f| f.file.clone()).collect();
         if let Some(t) = &self.trained {
             s.insert(t.file.file.clone());
         }
@@ -131,12 +135,35 @@ impl Meta {
     }
 }
 
+/// Takes the directory's writer lock, or says who holds it.
+fn take_lock(dir: &Path) -> Result<std::fs::File> {
+    let path = dir.join(LOCK_FILE);
+    let f = std::fs::OpenOptions::new()
+        .create(true)
+        .truncate(false)
+        .write(true)
+        .open(&path)
+        .with_context(|| format!("opening {}", path.display()))?;
+    match f.try_lock() {
+        Ok(()) => Ok(f),
+        Err(std::fs::TryLockError::WouldBlock) => {
+            bail!("{}: another vpr process is writing this index (it holds {LOCK_FILE}); wait for it to finish", dir.display())
+        }
+        Err(std::fs::TryLockError::Error(e)) => Err(e).with_context(|| format!("locking {}", path.display())),
+    }
+}
+
 fn read_meta(dir: &Path) -> Result<Meta> {
     let path = dir.join(META_FILE);
     let text = std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
     let meta: Meta = serde_json::from_str(&text).with_context(|| format!("{}: not a valid index meta file", path.display()))?;
     ensure!(meta.format == META_FORMAT, "{}: format {:?}, expected {META_FORMAT:?}", path.display(), meta.format);
-    ensure!(meta.format_version == META_VERSION, "{}: format version {} not supported", path.display(), meta.format_version);
+    ensure!(
+        (1..=META_VERSION).contains(&meta.format_version),
+        "{}: index format version {} is newer than this vpr reads ({META_VERSION})",
+        path.display(),
+        meta.format_version
+    );
     Ok(meta)
 }
 
@@ -155,12 +182,24 @@ fn open_ref(dir: &Path, r: &FileRef, kind: [u8; 4]) -> Result<SegFile> {
     Ok(f)
 }
 
+/// The lock file a writer holds for as long as it lives (tantivy's model: one writer at a time,
+/// readers never wait).
+pub const LOCK_FILE: &str = "writer.lock";
+
+/// Segments beyond which a commit merges the smallest run of [`MERGE_WINDOW`] neighbours, so an
+/// index built in many commits (a city at 256 images per commit is ~1,000) stays a few dozen
+/// files however it was built.
+pub const MAX_SEGMENTS: usize = 24;
+pub const MERGE_WINDOW: usize = 8;
+
 /// Appends items to an index directory, one committed segment per batch.
 pub struct IndexWriter {
     dir: PathBuf,
     meta: Meta,
     ids: HashSet<String>,
     paths: HashSet<String>,
+    /// Held (an exclusive OS file lock) until the writer is dropped.
+    _lock: std::fs::File,
 }
 
 /// What one [`IndexWriter::add`] did.
@@ -177,8 +216,12 @@ impl IndexWriter {
     pub fn open_or_create(dir: &Path, factory: &str, metric: Metric, dim: usize, model: ModelRecord) -> Result<IndexWriter> {
         let spec: IndexSpec = factory.parse()?;
         spec.check_dim(dim)?;
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+        // The lock is taken before looking for meta.json, so two builds started at once cannot
+        // both create the index (the second would overwrite the first's commits).
+        let lock = take_lock(dir)?;
         if dir.join(META_FILE).exists() {
-            let w = IndexWriter::open(dir)?;
+            let w = IndexWriter::open_locked(dir, lock)?;
             let m = &w.meta;
             let mp = dir.join(META_FILE);
             ensure!(m.factory == spec.to_string(), "{}: index is {}, not {spec}", mp.display(), m.factory);
@@ -187,39 +230,44 @@ impl IndexWriter {
             ensure!(m.model.sha256 == model.sha256, "{}: index was built with model {}, not {}", mp.display(), m.model.sha256, model.sha256);
             return Ok(w);
         }
-        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
         let meta = Meta {
             format: META_FORMAT.into(),
             format_version: META_VERSION,
             factory: spec.to_string(),
             metric,
             dim,
-            storage: if spec.codec == Codec::FlatF16 { "f16" } else { "f32" }.into(),
+            storage: if spec.codec == Codec::FlatF16 { Storage::F16 } else { Storage::F32 },
             model,
             segments: Vec::new(),
             trained: None,
             next_file: 1,
         };
         write_meta(dir, &meta)?;
-        IndexWriter::open(dir)
+        IndexWriter::open_locked(dir, lock)
     }
 
-    /// Opens an existing index for appending; deletes files left by an uncommitted batch.
+    /// Opens an existing index for appending; deletes files left by an uncommitted batch. Fails
+    /// at once with a clear error while another process (or writer) holds the index.
     pub fn open(dir: &Path) -> Result<IndexWriter> {
+        ensure!(dir.join(META_FILE).exists(), "{}: no index here ({META_FILE} missing)", dir.display());
+        IndexWriter::open_locked(dir, take_lock(dir)?)
+    }
+
+    fn open_locked(dir: &Path, lock: std::fs::File) -> Result<IndexWriter> {
         let reader = IndexReader::open(dir)?;
         let referenced = reader.meta.referenced();
         let listing = std::fs::read_dir(dir).with_context(|| format!("listing {}", dir.display()))?;
         for entry in listing {
             let entry = entry.with_context(|| format!("listing {}", dir.display()))?;
             let name = entry.file_name().to_string_lossy().into_owned();
-            let ours = name.starts_with("seg-") || name.starts_with("index-");
+            let ours = name.starts_with("seg-") || name.starts_with("index-") || name.starts_with(".tmp");
             if ours && !referenced.contains(&name) {
                 std::fs::remove_file(entry.path()).with_context(|| format!("removing uncommitted {}", entry.path().display()))?;
             }
         }
         let ids = reader.items.iter().map(|m| m.id.clone()).collect();
         let paths = reader.items.iter().map(|m| m.path.clone()).collect();
-        Ok(IndexWriter { dir: dir.to_path_buf(), meta: reader.meta, ids, paths })
+        Ok(IndexWriter { dir: dir.to_path_buf(), meta: reader.meta, ids, paths, _lock: lock })
     }
 
     pub fn meta(&self) -> &Meta {
@@ -235,12 +283,12 @@ impl IndexWriter {
     }
 
     /// True if an item with this id or path is already committed (resume: skip it).
-    pub fn is_committed(&self, item: &ItemMeta) -> bool {
+    pub fn is_committed(&self, item: &Place) -> bool {
         self.ids.contains(&item.id) || self.paths.contains(&item.path)
     }
 
     /// Writes one segment with the not-yet-committed items of the batch and commits it.
-    pub fn add(&mut self, vectors: ArrayView2<f32>, items: &[ItemMeta]) -> Result<AddReport> {
+    pub fn add(&mut self, vectors: ArrayView2<f32>, items: &[Place]) -> Result<AddReport> {
         ensure!(vectors.nrows() == items.len(), "{} vectors but {} item records", vectors.nrows(), items.len());
         ensure!(vectors.ncols() == self.meta.dim, "{}-dimensional vectors for a {}-dimensional index", vectors.ncols(), self.meta.dim);
         let mut keep = Vec::new();
@@ -267,26 +315,93 @@ impl IndexWriter {
             Ok(FileRef { file, bytes: segfile::HEADER_LEN as u64 + h.payload_len, crc32: h.crc32 })
         };
         let flat: Vec<f32> = keep.iter().flat_map(|&i| vectors.row(i).to_vec()).collect();
-        let vec_ref = if self.meta.storage == "f16" {
-            let bits: Vec<u16> = flat.iter().map(|&x| f16::from_f32(x).to_bits()).collect();
-            write("vec", KIND_F16, dim as u32, &segfile::le_bytes_u16(&bits))?
-        } else {
-            write("vec", KIND_F32, dim as u32, &segfile::le_bytes_f32(&flat))?
+        let vec_ref = match self.meta.storage {
+            Storage::F16 => {
+                let bits: Vec<u16> = flat.iter().map(|&x| f16::from_f32(x).to_bits()).collect();
+                write("vec", KIND_F16, dim as u32, &segfile::le_bytes_u16(&bits))?
+            }
+            Storage::F32 => write("vec", KIND_F32, dim as u32, &segfile::le_bytes_f32(&flat))?,
         };
-        let ords: Vec<u64> = (first..first + count).collect();
-        let ids_ref = write("ids", KIND_IDS, 1, &segfile::le_bytes_u64(&ords))?;
-        let metas: Vec<&ItemMeta> = keep.iter().map(|&i| &items[i]).collect();
+        let metas: Vec<&Place> = keep.iter().map(|&i| &items[i]).collect();
         let items_ref = write("items", KIND_ITEMS, 0, &serde_json::to_vec(&metas)?)?;
         let mut next = self.meta.clone();
-        next.segments.push(SegmentMeta { name, count, first, vectors: vec_ref, ids: ids_ref, items: items_ref });
+        next.segments.push(SegmentMeta { name, count, first, vectors: vec_ref, ids: None, items: items_ref });
         next.next_file += 1;
+        next.format_version = META_VERSION;
         write_meta(&self.dir, &next)?;
         self.meta = next;
         for it in metas {
             self.ids.insert(it.id.clone());
             self.paths.insert(it.path.clone());
         }
+        self.merge_if_needed()?;
         Ok(report)
+    }
+
+    /// Keeps the segment count at most [`MAX_SEGMENTS`]: while it is larger, the run of
+    /// [`MERGE_WINDOW`] neighbouring segments holding the fewest items is merged into one.
+    fn merge_if_needed(&mut self) -> Result<()> {
+        while self.meta.segments.len() > MAX_SEGMENTS {
+            let n = self.meta.segments.len();
+            let w = MERGE_WINDOW.min(n);
+            let sums: Vec<u64> = (0..=n - w).map(|i| self.meta.segments[i..i + w].iter().map(|s| s.count).sum()).collect();
+            let start = (0..sums.len()).min_by_key(|&i| (sums[i], std::cmp::Reverse(i))).unwrap_or(0);
+            self.merge(start..start + w)?;
+        }
+        Ok(())
+    }
+
+    /// Merges every segment into one (`vpr index compact`); returns how many segments were merged.
+    pub fn compact(&mut self) -> Result<usize> {
+        let n = self.meta.segments.len();
+        if n > 1 {
+            self.merge(0..n)?;
+        }
+        Ok(n)
+    }
+
+    /// Rewrites the neighbouring segments `range` as one, crash-safe like a commit: the merged
+    /// files are written under new names first (unreferenced, so a crash leaves only leftovers
+    /// the next open removes), `meta.json` is replaced atomically, and only then are the old files
+    /// deleted (a reader that mapped them keeps its maps). Ordinals do not change.
+    fn merge(&mut self, range: std::ops::Range<usize>) -> Result<()> {
+        if range.len() < 2 {
+            return Ok(());
+        }
+        let olds: Vec<SegmentMeta> = self.meta.segments[range.clone()].to_vec();
+        let vkind = self.meta.storage.kind();
+        let mut vecs = Vec::with_capacity(olds.len());
+        let mut items: Vec<Place> = Vec::new();
+        for s in &olds {
+            vecs.push(open_ref(&self.dir, &s.vectors, vkind)?);
+            let it = open_ref(&self.dir, &s.items, KIND_ITEMS)?;
+            let metas: Vec<Place> = serde_json::from_slice(it.payload()).with_context(|| format!("{}: bad item metadata", it.path.display()))?;
+            items.extend(metas);
+        }
+        let count: u64 = olds.iter().map(|s| s.count).sum();
+        let name = format!("seg-{:06}", self.meta.next_file);
+        let parts: Vec<&[u8]> = vecs.iter().map(|v| v.payload()).collect();
+        let vfile = format!("{name}.vec");
+        let h = segfile::write_parts(&self.dir.join(&vfile), vkind, self.meta.dim as u32, count, &parts)?;
+        let vectors = FileRef { file: vfile, bytes: segfile::HEADER_LEN as u64 + h.payload_len, crc32: h.crc32 };
+        let ifile = format!("{name}.items");
+        let h = segfile::write(&self.dir.join(&ifile), KIND_ITEMS, 0, count, &serde_json::to_vec(&items)?)?;
+        let items_ref = FileRef { file: ifile, bytes: segfile::HEADER_LEN as u64 + h.payload_len, crc32: h.crc32 };
+        drop(vecs);
+        let mut next = self.meta.clone();
+        let merged = SegmentMeta { name, count, first: olds[0].first, vectors, ids: None, items: items_ref };
+        next.segments.splice(range, [merged]);
+        next.next_file += 1;
+        next.format_version = META_VERSION;
+        write_meta(&self.dir, &next)?;
+        self.meta = next;
+        for s in &olds {
+            for f in [Some(&s.vectors), s.ids.as_ref(), Some(&s.items)].into_iter().flatten() {
+                // Unreferenced since the commit; a failure only leaves a file the next open removes.
+                let _ = std::fs::remove_file(self.dir.join(&f.file));
+            }
+        }
+        Ok(())
     }
 
     /// Trains the factory's index on all committed vectors, saves it and commits it.
@@ -315,34 +430,31 @@ impl IndexWriter {
 pub struct IndexReader {
     dir: PathBuf,
     meta: Meta,
-    segments: Vec<(SegFile, SegFile)>,
-    items: Vec<ItemMeta>,
+    segments: Vec<Arc<SegFile>>,
+    items: Vec<Place>,
 }
 
 impl IndexReader {
     /// Reads `meta.json` and opens (maps and checksums) every committed segment.
     pub fn open(dir: &Path) -> Result<IndexReader> {
         let meta = read_meta(dir)?;
-        let vkind = if meta.storage == "f16" { KIND_F16 } else { KIND_F32 };
+        let vkind = meta.storage.kind();
         let mut segments = Vec::new();
         let mut items = Vec::new();
         let mut expect_first = 0;
         for s in &meta.segments {
             let v = open_ref(dir, &s.vectors, vkind)?;
-            let ids = open_ref(dir, &s.ids, KIND_IDS)?;
             let it = open_ref(dir, &s.items, KIND_ITEMS)?;
-            for f in [&v, &ids, &it] {
+            for f in [&v, &it] {
                 ensure!(f.header.count == s.count, "{}: holds {} items, {META_FILE} says {}", f.path.display(), f.header.count, s.count);
             }
             ensure!(v.header.dims as usize == meta.dim, "{}: dimension {}, index is {}", v.path.display(), v.header.dims, meta.dim);
             ensure!(s.first == expect_first, "{}: segment {} starts at item {}, expected {expect_first}", dir.join(META_FILE).display(), s.name, s.first);
-            let ords = ids.u64s()?;
-            ensure!(ords.iter().copied().eq(s.first..s.first + s.count), "{}: ordinal ids are not {}..{}", ids.path.display(), s.first, s.first + s.count);
-            let metas: Vec<ItemMeta> = serde_json::from_slice(it.payload()).with_context(|| format!("{}: bad item metadata", it.path.display()))?;
+            let metas: Vec<Place> = serde_json::from_slice(it.payload()).with_context(|| format!("{}: bad item metadata", it.path.display()))?;
             ensure!(metas.len() as u64 == s.count, "{}: {} item records, expected {}", it.path.display(), metas.len(), s.count);
             items.extend(metas);
             expect_first += s.count;
-            segments.push((v, ids));
+            segments.push(Arc::new(v));
         }
         Ok(IndexReader { dir: dir.to_path_buf(), meta, segments, items })
     }
@@ -360,14 +472,14 @@ impl IndexReader {
     }
 
     /// Item metadata, indexed by ordinal id (the ids [`Index::search`] returns).
-    pub fn items(&self) -> &[ItemMeta] {
+    pub fn items(&self) -> &[Place] {
         &self.items
     }
 
     /// All committed vectors as one n x dim f32 matrix.
     pub fn vectors(&self) -> Result<Array2<f32>> {
         let mut out = Vec::with_capacity(self.len() * self.meta.dim);
-        for (v, _) in &self.segments {
+        for v in &self.segments {
             match v.header.kind {
                 KIND_F16 => out.extend(v.u16s()?.iter().map(|&b| f16::from_bits(b).to_f32())),
                 _ => out.extend_from_slice(v.f32s()?),
@@ -379,6 +491,11 @@ impl IndexReader {
     /// The searchable index: the committed trained index plus any later segments, or (with
     /// none trained) an index built now from all vectors with `seed`.
     pub fn index(&self, seed: u64) -> Result<Index> {
+        let spec: IndexSpec = self.meta.factory.parse()?;
+        if self.meta.trained.is_none() && spec.ivf.is_none() && spec.opq.is_none() && spec.pq_m().is_none() {
+            // Exact search needs no training: serve the committed vectors from their maps.
+            return Index::flat_mapped(spec, self.meta.metric, self.meta.dim, self.segments.clone());
+        }
         let vectors = self.vectors()?;
         let Some(t) = &self.meta.trained else {
             ensure!(vectors.nrows() > 0, "{}: no items to index", self.dir.display());
@@ -403,10 +520,10 @@ mod tests {
         ModelRecord { record: serde_json::json!({"name": "test-model"}), sha256: "ab".repeat(32) }
     }
 
-    fn batch(start: usize, n: usize, d: usize) -> (Array2<f32>, Vec<ItemMeta>) {
+    fn batch(start: usize, n: usize, d: usize) -> (Array2<f32>, Vec<Place>) {
         let v = Array2::from_shape_fn((n, d), |(i, t)| ((start + i) * 31 + t * 7) as f32 % 13.0 - 6.0);
         let items = (start..start + n)
-            .map(|i| ItemMeta { id: format!("p{i}"), path: format!("img/{i}.jpg"), lat: Some(36.3 + i as f64 * 1e-4), lon: Some(127.4), heading: Some(45.0 * (i % 8) as f64), frame: None })
+            .map(|i| Place { id: format!("p{i}"), path: format!("img/{i}.jpg"), lat: Some(36.3 + i as f64 * 1e-4), lon: Some(127.4), heading_deg: Some(45.0 * (i % 8) as f64), frame: None })
             .collect();
         (v, items)
     }
@@ -420,6 +537,7 @@ mod tests {
         assert_eq!(w.add(v.view(), &m).unwrap(), AddReport { added: 10, skipped: 0 });
         // Resuming the same batch plus new items adds only the new ones.
         let (v2, m2) = batch(5, 10, d);
+        drop(w);
         let mut w = IndexWriter::open_or_create(dir.path(), "Flat", Metric::L2, d, model()).unwrap();
         assert_eq!(w.add(v2.view(), &m2).unwrap(), AddReport { added: 5, skipped: 5 });
         let r = IndexReader::open(dir.path()).unwrap();
@@ -432,6 +550,7 @@ mod tests {
         let (_, ids) = idx.search(all.slice(ndarray::s![3..4, ..]), 1, 1).unwrap();
         assert_eq!(ids[[0, 0]], 3);
         // A different model or dimension is refused.
+        drop(w);
         let other = ModelRecord { record: serde_json::json!({}), sha256: "cd".repeat(32) };
         assert!(IndexWriter::open_or_create(dir.path(), "Flat", Metric::L2, d, other).is_err());
         assert!(IndexWriter::open_or_create(dir.path(), "Flat", Metric::L2, 4, model()).is_err());
@@ -451,12 +570,115 @@ mod tests {
         std::fs::write(dir.path().join(META_FILE), &meta_before).unwrap();
         let r = IndexReader::open(dir.path()).unwrap();
         assert_eq!(r.len(), 6, "only the committed batch is visible");
-        assert_eq!(r.meta().storage, "f16");
+        assert_eq!(r.meta().storage, Storage::F16);
         // Reopening for writing removes the orphans, and the lost batch can be added again.
+        drop(w);
         let mut w = IndexWriter::open(dir.path()).unwrap();
-        assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 1 + 3);
+        assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 1 + 2 + 1, "meta, one segment (vectors + items), the lock");
         assert_eq!(w.add(v2.view(), &m2).unwrap().added, 4);
         assert_eq!(IndexReader::open(dir.path()).unwrap().len(), 10);
+    }
+
+    #[test]
+    fn a_second_writer_is_refused_while_the_first_holds_the_lock() {
+        let dir = tempfile::tempdir().unwrap();
+        let w = IndexWriter::open_or_create(dir.path(), "Flat", Metric::L2, 4, model()).unwrap();
+        let err = format!("{:#}", IndexWriter::open(dir.path()).err().unwrap());
+        assert!(err.contains("another vpr process is writing"), "{err}");
+        assert!(IndexWriter::open_or_create(dir.path(), "Flat", Metric::L2, 4, model()).is_err());
+        // Readers are never blocked.
+        assert_eq!(IndexReader::open(dir.path()).unwrap().len(), 0);
+        drop(w);
+        IndexWriter::open(dir.path()).unwrap();
+    }
+
+    /// Many small commits stay a bounded number of segments; merged segments keep every item
+    /// once, in order, with the same vectors; an interrupted merge (files written, meta.json not
+    /// replaced) leaves the index as it was and its files are removed on the next open.
+    #[test]
+    fn segments_are_merged_crash_safely() {
+        let dir = tempfile::tempdir().unwrap();
+        let d = 4;
+        let mut w = IndexWriter::open_or_create(dir.path(), "FlatF16", Metric::InnerProduct, d, model()).unwrap();
+        let mut all = Vec::new();
+        for b in 0..60 {
+            let (v, m) = batch(b * 3, 3, d);
+            w.add(v.view(), &m).unwrap();
+            all.push((v, m));
+        }
+        assert!(w.meta().segments.len() <= MAX_SEGMENTS, "{} segments", w.meta().segments.len());
+        let r = IndexReader::open(dir.path()).unwrap();
+        assert_eq!(r.len(), 180);
+        let want_items: Vec<Place> = all.iter().flat_map(|(_, m)| m.clone()).collect();
+        assert_eq!(r.items(), &want_items[..]);
+        let vecs = r.vectors().unwrap();
+        for (i, (v, _)) in all.iter().enumerate() {
+            for j in 0..3 {
+                let got = vecs.row(i * 3 + j);
+                for (a, b) in got.iter().zip(v.row(j)) {
+                    assert!((a - b).abs() <= 4e-3 * b.abs().max(1.0), "item {}: {a} vs {b}", i * 3 + j);
+                }
+            }
+        }
+        // Only referenced files (plus meta and the lock) remain.
+        let files: Vec<String> = std::fs::read_dir(dir.path()).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).collect();
+        let n = w.meta().segments.len();
+        assert_eq!(files.len(), 2 * n + 2, "{files:?}");
+        assert_eq!(w.compact().unwrap(), n);
+        assert_eq!(w.meta().segments.len(), 1);
+        assert_eq!(IndexReader::open(dir.path()).unwrap().items(), &want_items[..]);
+
+        // A crash inside a compaction, after the merged files are written and before meta.json
+        // is replaced: the state is "old meta.json, old files, new unreferenced files".
+        let dir2 = tempfile::tempdir().unwrap();
+        let mut w2 = IndexWriter::open_or_create(dir2.path(), "Flat", Metric::InnerProduct, d, model()).unwrap();
+        for (v, m) in &all[..10] {
+            w2.add(v.view(), m).unwrap();
+        }
+        let saved: Vec<(std::path::PathBuf, Vec<u8>)> = std::fs::read_dir(dir2.path())
+            .unwrap()
+            .map(|e| e.unwrap().path())
+            .map(|p| (p.clone(), std::fs::read(&p).unwrap()))
+            .collect();
+        w2.compact().unwrap();
+        drop(w2);
+        for (p, bytes) in &saved {
+            std::fs::write(p, bytes).unwrap();
+        }
+        let r = IndexReader::open(dir2.path()).unwrap();
+        assert_eq!(r.len(), 30, "the old segments are intact");
+        assert_eq!(r.items(), &want_items[..30]);
+        let w3 = IndexWriter::open(dir2.path()).unwrap();
+        assert_eq!(w3.meta().segments.len(), 10);
+        let names: std::collections::HashSet<String> =
+            std::fs::read_dir(dir2.path()).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).collect();
+        assert_eq!(names.len(), 2 * 10 + 2, "the merge's unreferenced files were removed: {names:?}");
+    }
+
+    #[test]
+    fn format_1_directories_are_read() {
+        let dir = tempfile::tempdir().unwrap();
+        let d = 4;
+        let mut w = IndexWriter::open_or_create(dir.path(), "Flat", Metric::L2, d, model()).unwrap();
+        let (v, m) = batch(0, 5, d);
+        w.add(v.view(), &m).unwrap();
+        drop(w);
+        // Rewrite meta.json as format 1 wrote it: version 1, an ids file per segment, "heading".
+        let mut j: serde_json::Value = serde_json::from_slice(&std::fs::read(dir.path().join(META_FILE)).unwrap()).unwrap();
+        j["format_version"] = 1.into();
+        let ids = segfile::write(&dir.path().join("seg-000001.ids"), *b"IDS8", 1, 5, &[0u8; 40]).unwrap();
+        j["segments"][0]["ids"] = serde_json::json!({"file": "seg-000001.ids", "bytes": segfile::HEADER_LEN as u64 + ids.payload_len, "crc32": ids.crc32});
+        std::fs::write(dir.path().join(META_FILE), serde_json::to_vec(&j).unwrap()).unwrap();
+        let r = IndexReader::open(dir.path()).unwrap();
+        assert_eq!(r.len(), 5);
+        assert_eq!(r.items()[2].heading_deg, m[2].heading_deg);
+        // Appending keeps the old ids file referenced (it is not a leftover) and writes format 2.
+        let mut w = IndexWriter::open(dir.path()).unwrap();
+        assert!(dir.path().join("seg-000001.ids").exists());
+        let (v2, m2) = batch(5, 2, d);
+        w.add(v2.view(), &m2).unwrap();
+        assert_eq!(w.meta().format_version, META_VERSION);
+        assert_eq!(IndexReader::open(dir.path()).unwrap().len(), 7);
     }
 
     #[test]

@@ -8,12 +8,9 @@
 
 use std::cmp::Ordering;
 
-/// One candidate: an internal "higher is better" score and a database id.
-#[derive(Clone, Copy, Debug, PartialEq)]
-pub struct Hit {
-    pub score: f32,
-    pub id: u32,
-}
+/// One candidate: an internal "higher is better" score and a database id (the type every stage
+/// shares).
+pub use vpr_core::Hit;
 
 /// Ranking order: better first (higher score, then smaller id). NaN scores rank last.
 #[inline]

@@ -6,7 +6,6 @@
 //! images with a model file refuses one whose bytes differ.
 
 use anyhow::{bail, Context, Result};
-use sha2::{Digest, Sha256};
 use std::path::{Path, PathBuf};
 use vpr_index::ModelRecord;
 use vpr_pool::model::Model;
@@ -18,10 +17,6 @@ pub fn model_path(index_dir: &Path) -> PathBuf {
     index_dir.join(MODEL_FILE)
 }
 
-fn hex(bytes: &[u8]) -> String {
-    bytes.iter().map(|b| format!("{b:02x}")).collect()
-}
-
 /// The record an index keeps of a model: a summary of its header (for `vpr index info`) and the
 /// sha256 of the file's bytes.
 pub fn record(model: &Model, bytes: &[u8]) -> ModelRecord {
@@ -29,13 +24,13 @@ pub fn record(model: &Model, bytes: &[u8]) -> ModelRecord {
     ModelRecord {
         record: serde_json::json!({
             "file": MODEL_FILE,
-            "pipeline": h.pipeline,
+            "pipeline": h.pipeline.to_string(),
             "output_dim": h.output_dim,
-            "backbone": h.spec.backbone,
+            "backbone": h.pipeline.backbone.name(),
             "backbone_weights_sha256": h.backbone_weights_sha256,
             "seed": h.seed,
         }),
-        sha256: hex(&Sha256::digest(bytes)),
+        sha256: vpr_core::sha256_hex(bytes),
     }
 }
 
@@ -60,7 +55,7 @@ pub fn install(index_dir: &Path, bytes: &[u8]) -> Result<()> {
 pub fn load(index_dir: &Path, expected: &ModelRecord) -> Result<Model> {
     let path = model_path(index_dir);
     let (model, bytes) = read_model(&path)?;
-    let got = hex(&Sha256::digest(&bytes));
+    let got = vpr_core::sha256_hex(&bytes);
     if got != expected.sha256 {
         bail!("{}: sha256 {got} differs from the model this index was built with ({})", path.display(), expected.sha256);
     }

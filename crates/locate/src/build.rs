@@ -11,21 +11,9 @@ use crate::artefact;
 use anyhow::{bail, Context, Result};
 use ndarray::Array2;
 use std::path::{Path, PathBuf};
-use vpr_backbone::local::LocalFeatures;
-use vpr_backbone::{pipeline::extract_images, Backbone, Head, Kind, SessionOptions};
-use vpr_index::{IndexSpec, IndexWriter, ItemMeta, Metric};
-
-/// One database image and what is known about where it was taken.
-#[derive(Clone, Debug, PartialEq)]
-pub struct DbImage {
-    /// Stable id (unique in the index), e.g. the path relative to the dataset root.
-    pub id: String,
-    pub path: PathBuf,
-    pub lat: Option<f64>,
-    pub lon: Option<f64>,
-    pub heading: Option<f64>,
-    pub frame: Option<i64>,
-}
+use vpr_backbone::{pipeline::extract_images, Backbone, Head, SessionOptions};
+use vpr_core::{LocalFeatures, Place};
+use vpr_index::{IndexSpec, IndexWriter, Metric};
 
 #[derive(Clone, Debug)]
 pub struct BuildOptions {
@@ -86,43 +74,48 @@ pub fn add_images(
     home: &Path,
     dir: &Path,
     model: Option<&Path>,
-    images: &[DbImage],
+    images: &[Place],
     opts: &BuildOptions,
     mut progress: impl FnMut(BuildProgress),
 ) -> Result<BuildReport> {
     let meta_path = dir.join(vpr_index::store::META_FILE);
-    let mut writer = if meta_path.exists() {
+    // The model file is read, parsed and hashed once: the given file when there is one (it must be
+    // the index's own), else the index's copy, checked against its record.
+    let (mut writer, model) = if meta_path.exists() {
         let w = IndexWriter::open(dir)?;
-        if let Some(m) = model {
-            let (parsed, bytes) = artefact::read_model(m)?;
-            let rec = artefact::record(&parsed, &bytes);
-            if rec.sha256 != w.meta().model.sha256 {
-                bail!(
-                    "{}: this index was built with another model ({} in {}); add images with that model or build a new index",
-                    m.display(),
-                    w.meta().model.sha256,
-                    artefact::model_path(dir).display()
-                );
+        let model = match model {
+            Some(m) => {
+                let (parsed, bytes) = artefact::read_model(m)?;
+                let rec = artefact::record(&parsed, &bytes);
+                if rec.sha256 != w.meta().model.sha256 {
+                    bail!(
+                        "{}: this index was built with another model ({} in {}); add images with that model or build a new index",
+                        m.display(),
+                        w.meta().model.sha256,
+                        artefact::model_path(dir).display()
+                    );
+                }
+                parsed
             }
-        }
-        w
+            None => artefact::load(dir, &w.meta().model)?,
+        };
+        (w, model)
     } else {
         let Some(m) = model else { bail!("{}: no index here yet; give the model to build one with", dir.display()) };
         let (parsed, bytes) = artefact::read_model(m)?;
         let rec = artefact::record(&parsed, &bytes);
         artefact::install(dir, &bytes)?;
-        IndexWriter::open_or_create(dir, &opts.factory, Metric::InnerProduct, parsed.header.output_dim, rec)?
+        let w = IndexWriter::open_or_create(dir, &opts.factory, Metric::InnerProduct, parsed.header.output_dim, rec)?;
+        (w, parsed)
     };
-    let model = artefact::load(dir, &writer.meta().model)?;
     let factory = writer.meta().factory.clone();
 
     let mut report = BuildReport { total: images.len(), ..Default::default() };
     let mut seen = std::collections::HashSet::new();
-    let todo: Vec<&DbImage> = images
+    let todo: Vec<&Place> = images
         .iter()
         .filter(|im| {
-            let item = item_meta(im);
-            let fresh = !writer.is_committed(&item) && seen.insert(im.id.clone());
+            let fresh = !writer.is_committed(im) && seen.insert(im.id.clone());
             if !fresh {
                 report.already += 1;
             }
@@ -132,13 +125,13 @@ pub fn add_images(
     progress(BuildProgress::Start { total: images.len(), todo: todo.len() });
 
     if !todo.is_empty() {
-        let kind = Kind::parse(&model.header.spec.backbone)?;
+        let kind = model.spec().backbone;
         let mut net = Backbone::load(home, kind, Head::LocalFeatures, SessionOptions { threads: opts.threads })?;
-        model.check_backbone(kind.name(), &net.weights_sha256).with_context(|| artefact::model_path(dir).display().to_string())?;
+        model.check_backbone(kind, &net.weights_sha256).with_context(|| artefact::model_path(dir).display().to_string())?;
         let cfg = model.extract_config();
         let limits = vpr_data::ImageLimits::default();
         for chunk in todo.chunks(opts.commit_every.max(1)) {
-            let paths: Vec<PathBuf> = chunk.iter().map(|im| im.path.clone()).collect();
+            let paths: Vec<PathBuf> = chunk.iter().map(|im| PathBuf::from(&im.path)).collect();
             let mut feats: Vec<(usize, LocalFeatures)> = Vec::with_capacity(chunk.len());
             extract_images(&mut net, &paths, cfg, opts.batch, limits, |i, r| {
                 progress(BuildProgress::Image);
@@ -155,7 +148,7 @@ pub fn add_images(
                 match model.describe(f) {
                     Ok(v) => {
                         data.extend_from_slice(&v);
-                        items.push(item_meta(chunk[*i]));
+                        items.push(chunk[*i].clone());
                     }
                     Err(e) => report.failed.push((paths[*i].clone(), format!("{e:#}"))),
                 }
@@ -177,15 +170,4 @@ pub fn add_images(
         report.trained = true;
     }
     Ok(report)
-}
-
-fn item_meta(im: &DbImage) -> ItemMeta {
-    ItemMeta {
-        id: im.id.clone(),
-        path: im.path.to_string_lossy().into_owned(),
-        lat: im.lat,
-        lon: im.lon,
-        heading: im.heading,
-        frame: im.frame,
-    }
 }

@@ -11,10 +11,12 @@ use serde::Serialize;
 use std::path::{Path, PathBuf};
 use std::sync::{Condvar, Mutex};
 use std::time::Instant;
-use vpr_backbone::local::{extract_batch, prepare, ExtractConfig};
-use vpr_backbone::{Backbone, Head, Kind, SessionOptions};
-use vpr_geo::estimate::{estimate_position, Candidate, Estimate, EstimateConfig};
-use vpr_index::{Index, IndexReader, ItemMeta, SearchParams};
+use vpr_backbone::local::{extract_batch, prepare_for};
+use vpr_backbone::{Backbone, Head, SessionOptions};
+pub use vpr_core::Match;
+use vpr_core::{Estimate, ExtractConfig, Place};
+use vpr_geo::estimate::{estimate_position, Candidate, EstimateConfig};
+use vpr_index::{Index, IndexReader, SearchParams};
 use vpr_pool::model::Model;
 
 #[derive(Clone, Debug)]
@@ -45,27 +47,6 @@ impl Default for LocatorOptions {
             limits: vpr_data::ImageLimits::default(),
         }
     }
-}
-
-/// One retrieved database image.
-#[derive(Clone, Debug, Serialize)]
-pub struct Match {
-    /// 1-based rank.
-    pub rank: usize,
-    /// Position of the item in the index (stable: items are only appended).
-    pub ordinal: usize,
-    pub id: String,
-    pub path: String,
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub lat: Option<f64>,
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub lon: Option<f64>,
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub heading_deg: Option<f64>,
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub frame: Option<i64>,
-    /// Similarity to the query (inner product of L2-normalised descriptors; higher is better).
-    pub score: f32,
 }
 
 /// Milliseconds per stage of one query.
@@ -118,7 +99,7 @@ pub struct Locator {
     cfg: ExtractConfig,
     sessions: SessionPool,
     index: Index,
-    items: Vec<ItemMeta>,
+    items: Vec<Place>,
     opts: LocatorOptions,
 }
 
@@ -131,11 +112,11 @@ impl Locator {
             bail!("{}: the index holds no images", index_dir.display());
         }
         let model = artefact::load(index_dir, &reader.meta().model)?;
-        let kind = Kind::parse(&model.header.spec.backbone)?;
+        let kind = model.spec().backbone;
         let mut nets = Vec::new();
         for _ in 0..opts.workers.max(1) {
             let net = Backbone::load(home, kind, Head::LocalFeatures, SessionOptions { threads: opts.threads })?;
-            model.check_backbone(kind.name(), &net.weights_sha256).with_context(|| artefact::model_path(index_dir).display().to_string())?;
+            model.check_backbone(kind, &net.weights_sha256).with_context(|| artefact::model_path(index_dir).display().to_string())?;
             nets.push(net);
         }
         let seed = reader.meta().trained.as_ref().map_or(1, |t| t.seed);
@@ -164,7 +145,7 @@ impl Locator {
     }
 
     /// Database items by ordinal.
-    pub fn items(&self) -> &[ItemMeta] {
+    pub fn items(&self) -> &[Place] {
         &self.items
     }
 
@@ -198,7 +179,7 @@ impl Locator {
     /// The global descriptor of an image (what the index is searched with).
     pub fn describe(&self, img: &image::RgbImage) -> Result<(Vec<f32>, Timings)> {
         let t = Instant::now();
-        let prepared = prepare(img, self.cfg.max_side);
+        let prepared = prepare_for(img, &self.cfg);
         let feats = self.sessions.with(|net| extract_batch(net, &[&prepared], self.cfg))?;
         let features_ms = ms(t);
         let t = Instant::now();
@@ -213,32 +194,17 @@ impl Locator {
         let t = Instant::now();
         let k = top.max(1).max(self.opts.estimate.top_k);
         let params = SearchParams { nprobe: self.opts.nprobe, rerank: self.opts.rerank };
-        let hits = self.index.search_hits(&v, k, params).pop().unwrap_or_default();
+        let hits = self.index.search_hits(&v, k, params)?.pop().unwrap_or_default();
         timings.search_ms = ms(t);
         let all: Vec<Match> = hits
             .iter()
             .enumerate()
             .filter_map(|(r, h)| {
-                let m = self.items.get(h.id as usize)?;
-                Some(Match {
-                    rank: r + 1,
-                    ordinal: h.id as usize,
-                    id: m.id.clone(),
-                    path: m.path.clone(),
-                    lat: m.lat,
-                    lon: m.lon,
-                    heading_deg: m.heading,
-                    frame: m.frame,
-                    score: h.score,
-                })
+                let place = self.items.get(h.id as usize)?.clone();
+                Some(Match { rank: r + 1, ordinal: h.id, place, score: h.score })
             })
             .collect();
-        let cands: Vec<Candidate> = all
-            .iter()
-            .take(self.opts.estimate.top_k)
-            // Matches without a position take part as unplaced candidates: they lower the confidence.
-            .map(|m| Candidate { lat: m.lat.unwrap_or(f64::NAN), lon: m.lon.unwrap_or(f64::NAN), score: m.score, heading_deg: m.heading_deg })
-            .collect();
+        let cands = candidates(&all, self.opts.estimate.top_k);
         let estimate = estimate_position(&cands, &self.opts.estimate);
         let mut matches = all;
         matches.truncate(top.max(1));
@@ -247,6 +213,55 @@ impl Locator {
     }
 }
 
+/// The estimate's candidates: the best `top_k` matches. Matches without a position take part as
+/// unplaced candidates, so they lower the confidence instead of vanishing.
+fn candidates(matches: &[Match], top_k: usize) -> Vec<Candidate> {
+    matches
+        .iter()
+        .take(top_k)
+        .map(|m| Candidate {
+            lat: m.place.lat.unwrap_or(f64::NAN),
+            lon: m.place.lon.unwrap_or(f64::NAN),
+            score: m.score,
+            heading_deg: m.place.heading_deg,
+        })
+        .collect()
+}
+
 fn ms(t: Instant) -> f64 {
     t.elapsed().as_secs_f64() * 1e3
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use vpr_core::ItemId;
+
+    fn m(rank: usize, lat: Option<f64>, score: f32) -> Match {
+        let mut place = Place::new(format!("p{rank}"), format!("p{rank}.jpg"));
+        place.lat = lat;
+        place.lon = lat.map(|_| 127.0);
+        Match { rank, ordinal: rank as ItemId, place, score }
+    }
+
+    #[test]
+    fn candidates_keep_unplaced_matches_and_the_order() {
+        let ms = [m(1, Some(36.0), 0.9), m(2, None, 0.8), m(3, Some(36.0001), 0.7)];
+        let c = candidates(&ms, 2);
+        assert_eq!(c.len(), 2);
+        assert_eq!((c[0].lat, c[0].score), (36.0, 0.9));
+        assert!(c[1].lat.is_nan() && c[1].lon.is_nan(), "a match without a position stays, unplaced");
+        let e = estimate_position(&candidates(&ms, 3), &EstimateConfig::default()).unwrap();
+        assert_eq!(e.support, 2);
+        assert!(e.confidence < 1.0, "the unplaced match keeps its share of the weight");
+    }
+
+    #[test]
+    fn matches_serialise_flat() {
+        let j = serde_json::to_value(m(1, Some(36.0), 0.5)).unwrap();
+        assert_eq!(j["id"], "p1");
+        assert_eq!(j["rank"], 1);
+        assert_eq!(j["lat"], 36.0);
+        assert!(j.get("place").is_none());
+    }
 }

@@ -28,6 +28,9 @@ pub enum PoolError {
         method: &'static str,
         what: &'static str,
     },
+    /// A k-means, PCA or product failed (bad shapes, non-finite data, ...).
+    #[error(transparent)]
+    Linalg(#[from] vpr_linalg::LinalgError),
     /// A pooling specification string could not be parsed.
     #[error("cannot parse pooling method {input:?}: {reason}")]
     Parse { input: String, reason: String },

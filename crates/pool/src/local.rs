@@ -1,13 +1,7 @@
-//! Local features taken from a dense CNN feature map, DELF style.
-//!
-//! Every pooling method in [`crate::methods`] consumes such a set: descriptors plus the pixel
-//! position of each one (the spatial methods, SPVP and MOP, need positions to split the image into
-//! patches). The type and its selection live with the stage that produces them,
-//! `vpr_backbone::local`; they are re-exported here so pooling code and its users name one type.
+//! The local features pooling consumes (the type lives in `vpr_core`, below every stage, so
+//! pooling does not depend on the backbone that produces them).
 
-pub use vpr_backbone::local::{
-    all_locations, l2_normalize, l2_normalize_rows, select_top_k, LocalFeatures, ScoreSource, SelectConfig, DEFAULT_TOP_K,
-};
+pub use vpr_core::{l2_normalize, l2_normalize_rows, LocalFeatures};
 
 use crate::error::{PoolError, Result};
 

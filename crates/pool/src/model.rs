@@ -7,21 +7,21 @@
 //! the JSON header under the metadata key `vpr`) | sha256 of everything before it (32 bytes).
 //! Written atomically.
 
-use crate::error::PoolError;
-use crate::kmeans::{sample_rows, Codebook, KMeansConfig};
+use vpr_linalg::kmeans::Codebook;
 use crate::local::{l2_normalize, l2_normalize_rows, LocalFeatures};
 use crate::methods::{rmac_features, Idf, PoolInput, PoolingMethod, PyramidLayout, SpvpPca, SpvpProjection};
-use crate::pca::{Pca, PcaConfig};
-use crate::pipeline::{Layer, LocalTransform, PipelineSpec, Reduction, Selection};
+use vpr_linalg::pca::Pca;
+use crate::pipeline::{LocalTransform, PipelineSpec, Reduction};
 use anyhow::{anyhow, bail, Context, Result};
 use ndarray::{Array1, Array2};
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 use std::collections::BTreeMap;
 use std::path::Path;
-use vpr_backbone::local::{ExtractConfig, Mode};
+use vpr_core::{BackboneKind, ExtractConfig};
 
-pub const FORMAT_VERSION: u32 = 1;
+/// Version 2: the header records the pipeline once, as its canonical string.
+pub const FORMAT_VERSION: u32 = 2;
 const MAGIC: &[u8; 8] = b"VPRMODEL";
 
 /// What the model was trained on and how long it took.
@@ -30,6 +30,9 @@ pub struct TrainingSummary {
     pub images_listed: usize,
     pub images_used: usize,
     pub images_skipped: usize,
+    /// At most this many training images were used (a seeded sample of the listed ones).
+    #[serde(default)]
+    pub max_images: usize,
     pub local_features: usize,
     pub local_pca_samples: usize,
     pub codebook_samples: usize,
@@ -45,9 +48,8 @@ pub struct TrainingSummary {
 pub struct ModelHeader {
     pub format_version: u32,
     pub vpr_version: String,
-    /// The pipeline in its canonical string form.
-    pub pipeline: String,
-    pub spec: PipelineSpec,
+    /// The pipeline (stored as its canonical string, parsed on load).
+    pub pipeline: PipelineSpec,
     pub backbone_weights_sha256: String,
     pub max_side: u32,
     pub seed: u64,
@@ -75,20 +77,7 @@ pub struct Model {
     pub reduction: Option<ReductionModel>,
 }
 
-/// How the backbone must extract local features for `spec`.
-pub fn extract_config(spec: &PipelineSpec, max_side: u32) -> ExtractConfig {
-    ExtractConfig {
-        top_k: match spec.selection {
-            Selection::TopK(k) => k,
-            Selection::All => usize::MAX,
-        },
-        max_side,
-        mode: if spec.layer == Layer::Keypoints { Mode::Sparse } else { Mode::Dense },
-        normalize: spec.local != LocalTransform::Raw,
-    }
-}
-
-fn apply_local(local_pca: Option<&Pca>, f: &LocalFeatures) -> Result<LocalFeatures> {
+pub(crate) fn apply_local(local_pca: Option<&Pca>, f: &LocalFeatures) -> Result<LocalFeatures> {
     let Some(pca) = local_pca else { return Ok(f.clone()) };
     let mut g = f.clone();
     l2_normalize_rows(&mut g.desc);
@@ -97,7 +86,7 @@ fn apply_local(local_pca: Option<&Pca>, f: &LocalFeatures) -> Result<LocalFeatur
     Ok(g)
 }
 
-fn pool_one(spec: &PipelineSpec, cb: Option<&Codebook>, idf: Option<&Idf>, f: &LocalFeatures) -> Result<Vec<f32>> {
+pub(crate) fn pool_one(spec: &PipelineSpec, cb: Option<&Codebook>, idf: Option<&Idf>, f: &LocalFeatures) -> Result<Vec<f32>> {
     if let PoolingMethod::Rmac { levels } = spec.pooling {
         // R-MAC's regions are laid on the feature grid; the cell size is the features' scale.
         let stride = f.scale.first().copied().unwrap_or(16.0);
@@ -117,7 +106,7 @@ impl Model {
     /// The descriptor of one image's local features (L2-normalised).
     pub fn describe(&self, f: &LocalFeatures) -> Result<Vec<f32>> {
         let g = apply_local(self.local_pca.as_ref(), f)?;
-        let pooled = pool_one(&self.header.spec, self.codebook.as_ref(), self.idf.as_ref(), &g)?;
+        let pooled = pool_one(&self.header.pipeline, self.codebook.as_ref(), self.idf.as_ref(), &g)?;
         let mut out = match &self.reduction {
             None => pooled,
             Some(ReductionModel::Pca(p)) => p.transform_vec(&pooled)?,
@@ -127,15 +116,53 @@ impl Model {
         Ok(out)
     }
 
+    /// The descriptors of a batch of images, one row each: pooling in parallel, then the
+    /// reduction as one matrix product (for SPVP's 215,040-D PCA far faster than a product per
+    /// image).
+    pub fn describe_batch(&self, feats: &[LocalFeatures]) -> Result<Array2<f32>> {
+        use rayon::prelude::*;
+        let pooled: Vec<Vec<f32>> = feats
+            .par_iter()
+            .map(|f| {
+                let g = apply_local(self.local_pca.as_ref(), f)?;
+                pool_one(&self.header.pipeline, self.codebook.as_ref(), self.idf.as_ref(), &g)
+            })
+            .collect::<Result<_>>()?;
+        let mut out = match &self.reduction {
+            Some(ReductionModel::Pca(p)) => {
+                let d = p.dim_in();
+                let mut m = Array2::<f32>::zeros((pooled.len(), d));
+                for (mut r, v) in m.rows_mut().into_iter().zip(&pooled) {
+                    r.assign(&ndarray::ArrayView1::from(v.as_slice()));
+                }
+                drop(pooled);
+                p.transform(m.view())?
+            }
+            Some(ReductionModel::Patch(p)) => {
+                let rows: Vec<Vec<f32>> = pooled.par_iter().map(|v| p.apply(v)).collect::<std::result::Result<_, _>>()?;
+                stack_rows(&rows, self.header.output_dim)?
+            }
+            None => stack_rows(&pooled, self.header.output_dim)?,
+        };
+        crate::local::l2_normalize_rows(&mut out);
+        Ok(out)
+    }
+
     pub fn extract_config(&self) -> ExtractConfig {
-        extract_config(&self.header.spec, self.header.max_side)
+        self.header.pipeline.extract_config(self.header.max_side)
+    }
+
+    /// The pipeline this model computes.
+    pub fn spec(&self) -> &PipelineSpec {
+        &self.header.pipeline
     }
 
     /// Check that descriptors of this model can be computed with the backbone `name` whose weight
     /// file has sha256 `weights_sha256`.
-    pub fn check_backbone(&self, name: &str, weights_sha256: &str) -> Result<()> {
-        let want = &self.header.spec.backbone;
-        if name != want {
+    pub fn check_backbone(&self, backbone: BackboneKind, weights_sha256: &str) -> Result<()> {
+        let want = self.header.pipeline.backbone;
+        let name = backbone.name();
+        if backbone != want {
             bail!("the model was trained on {want} features, not {name}: describe with --backbone {want} (or train a model for {name})");
         }
         if weights_sha256 != self.header.backbone_weights_sha256 {
@@ -150,7 +177,7 @@ impl Model {
     // ---- serialisation ----
 
     /// Every PCA of the model with its array-name prefix.
-    fn pcas(&self) -> Vec<(String, &Pca)> {
+    pub(crate) fn pcas(&self) -> Vec<(String, &Pca)> {
         let mut out = Vec::new();
         if let Some(p) = &self.local_pca {
             out.push(("local_pca".to_string(), p));
@@ -234,7 +261,7 @@ impl Model {
                 whiten_eps,
             })
         };
-        let spec = &header.spec;
+        let spec = &header.pipeline;
         let local_pca = match spec.local {
             LocalTransform::Pca(_) => Some(pca("local_pca")?),
             _ => None,
@@ -254,7 +281,7 @@ impl Model {
             Reduction::None => None,
             Reduction::Pca { .. } => Some(ReductionModel::Pca(pca("reduction")?)),
             Reduction::PatchPca { .. } => {
-                let PoolingMethod::Spvp { levels } = &spec.pooling else { bail!("patch PCA without SPVP") };
+                let PoolingMethod::Spvp { levels, .. } = &spec.pooling else { bail!("patch PCA without SPVP") };
                 let cb = codebook.as_ref().ok_or_else(|| anyhow!("SPVP without codebook"))?;
                 let layout = PyramidLayout::new(levels, cb.k(), cb.dim())?;
                 let pcas = (0..layout.n_patches()).map(|i| pca(&format!("reduction.patch{i}"))).collect::<Result<Vec<_>>>()?;
@@ -276,151 +303,24 @@ impl Model {
     }
 }
 
-/// Training settings besides the pipeline.
-#[derive(Debug, Clone)]
-pub struct TrainConfig {
-    pub seed: u64,
-    pub max_side: u32,
-    /// Local features sampled for the codebook (paper: 10M).
-    pub max_codebook_features: usize,
-    /// Local features sampled for the local PCA.
-    pub max_local_pca_features: usize,
-    pub kmeans_iters: usize,
-}
-
-impl Default for TrainConfig {
-    fn default() -> Self {
-        TrainConfig { seed: 0, max_side: 640, max_codebook_features: 10_000_000, max_local_pca_features: 1_000_000, kmeans_iters: 25 }
-    }
-}
-
-fn stack(feats: &[LocalFeatures]) -> Result<Array2<f32>> {
-    let d = feats.iter().map(|f| f.dim()).find(|&d| d > 0).ok_or_else(|| anyhow!("no local features to train on"))?;
-    let n: usize = feats.iter().map(|f| f.len()).sum();
-    let mut out = Array2::<f32>::zeros((n, d));
-    let mut r = 0;
-    for f in feats {
-        out.slice_mut(ndarray::s![r..r + f.len(), ..]).assign(&f.desc);
-        r += f.len();
-    }
-    Ok(out)
-}
-
-/// Train every learned part of `spec` from the local features of a training set (already extracted
-/// with [`extract_config`]). `progress(stage)` is called as each stage starts.
-pub fn train(
-    spec: &PipelineSpec,
-    feats: &[LocalFeatures],
-    backbone_weights_sha256: &str,
-    cfg: &TrainConfig,
-    mut summary: TrainingSummary,
-    mut progress: impl FnMut(&str),
-    on_kmeans_iter: impl FnMut(&crate::kmeans::IterationReport),
-) -> Result<Model> {
-    let start = std::time::Instant::now();
-    if feats.is_empty() {
-        bail!("no training images could be read");
-    }
-    summary.local_features = feats.iter().map(|f| f.len()).sum();
-    let mut local_pca = None;
-    let mut feats: Vec<LocalFeatures> = feats.to_vec();
-    if let LocalTransform::Pca(d) = spec.local {
-        progress("local PCA");
-        let mut all = stack(&feats)?;
-        l2_normalize_rows(&mut all);
-        let sample = sample_rows(all.view(), cfg.max_local_pca_features, cfg.seed);
-        if d > sample.ncols() {
-            bail!("local PCA to {d} dimensions, but the features have only {}", sample.ncols());
+fn stack_rows(rows: &[Vec<f32>], d: usize) -> Result<Array2<f32>> {
+    let mut m = Array2::<f32>::zeros((rows.len(), d));
+    for (mut r, v) in m.rows_mut().into_iter().zip(rows) {
+        if v.len() != d {
+            bail!("a descriptor of length {}, expected {d}", v.len());
         }
-        summary.local_pca_samples = sample.nrows();
-        let p = Pca::fit_with(sample.view(), &PcaConfig::new(d.min(sample.nrows()), false, cfg.seed))?;
-        feats = feats.iter().map(|f| apply_local(Some(&p), f)).collect::<Result<_>>()?;
-        local_pca = Some(p);
+        r.assign(&ndarray::ArrayView1::from(v.as_slice()));
     }
-    let mut codebook = None;
-    if spec.needs_codebook() {
-        progress("codebook (k-means)");
-        let all = stack(&feats)?;
-        let sample = sample_rows(all.view(), cfg.max_codebook_features, cfg.seed.wrapping_add(1));
-        if sample.nrows() < spec.k {
-            bail!("{} local features are too few for a {}-word codebook", sample.nrows(), spec.k);
-        }
-        summary.codebook_samples = sample.nrows();
-        let kc = KMeansConfig { max_iters: cfg.kmeans_iters, seed: cfg.seed, ..KMeansConfig::default() };
-        let (cb, inertia) = Codebook::train_with(sample.view(), spec.k, &kc, on_kmeans_iter)?;
-        summary.kmeans_inertia = inertia;
-        codebook = Some(cb);
-    }
-    let mut idf = None;
-    if spec.pooling == PoolingMethod::Bow {
-        let cb = codebook.as_ref().ok_or_else(|| anyhow!("BoW needs a codebook"))?;
-        let words: Vec<Vec<u32>> = feats.iter().map(|f| cb.assign(f.desc.view())).collect::<std::result::Result<_, PoolError>>()?;
-        idf = Some(Idf::fit(words.iter().map(|w| w.as_slice()), spec.k)?);
-    }
-    progress("pooling the training images");
-    let pooled: Vec<Vec<f32>> = {
-        use rayon::prelude::*;
-        feats.par_iter().map(|f| pool_one(spec, codebook.as_ref(), idf.as_ref(), f)).collect::<Result<_>>()?
-    };
-    let dim = pooled.first().map_or(0, Vec::len);
-    let mut reduction = None;
-    let mut output_dim = dim;
-    match spec.reduction {
-        Reduction::None => {}
-        Reduction::Pca { dim: want, whiten } | Reduction::PatchPca { dim: want, whiten } => {
-            progress("descriptor PCA");
-            let mut m = Array2::<f32>::zeros((pooled.len(), dim));
-            for (i, v) in pooled.iter().enumerate() {
-                m.row_mut(i).assign(&ndarray::ArrayView1::from(v));
-            }
-            summary.reduction_samples = m.nrows();
-            summary.reduction_dim_requested = want;
-            if let Reduction::PatchPca { .. } = spec.reduction {
-                let PoolingMethod::Spvp { levels } = &spec.pooling else { bail!("patch PCA applies to SPVP only") };
-                let cb = codebook.as_ref().ok_or_else(|| anyhow!("SPVP without codebook"))?;
-                let layout = PyramidLayout::new(levels, cb.k(), cb.dim())?;
-                // A patch's PCA can have at most as many components as it has non-empty samples.
-                let used = want.min(m.nrows()).min(layout.block_dim());
-                let sp = SpvpPca::fit_per_patch(m.view(), &layout, &PcaConfig::new(used, whiten, cfg.seed))?;
-                summary.reduction_dim_used = used;
-                output_dim = sp.output_dim();
-                reduction = Some(ReductionModel::Patch(sp));
-            } else {
-                // PCA on n vectors has at most n meaningful components; with fewer training images
-                // than the requested dimension the model keeps n and records it.
-                let used = want.min(m.nrows()).min(dim);
-                let p = Pca::fit_with(m.view(), &PcaConfig::new(used, whiten, cfg.seed))?;
-                summary.reduction_dim_used = used;
-                output_dim = p.dim_out();
-                reduction = Some(ReductionModel::Pca(p));
-            }
-        }
-    }
-    summary.seconds = start.elapsed().as_secs_f64();
-    let header = ModelHeader {
-        format_version: FORMAT_VERSION,
-        vpr_version: env!("CARGO_PKG_VERSION").into(),
-        pipeline: spec.to_string(),
-        spec: spec.clone(),
-        backbone_weights_sha256: backbone_weights_sha256.into(),
-        max_side: cfg.max_side,
-        seed: cfg.seed,
-        output_dim,
-        training: summary,
-        pcas: BTreeMap::new(),
-    };
-    let mut model = Model { header, local_pca, codebook, idf, reduction };
-    model.header.pcas = model.pcas().into_iter().map(|(n, p)| (n, (p.whiten, p.whiten_eps))).collect();
-    Ok(model)
+    Ok(m)
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use rand::{Rng, SeedableRng};
 
     /// Synthetic local features: 12 images of 60 features in 16-D, clustered, spread over the image.
-    fn features() -> Vec<LocalFeatures> {
+    pub(crate) fn features() -> Vec<LocalFeatures> {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
         (0..12)
             .map(|img| {
@@ -437,8 +337,8 @@ mod tests {
 
     fn trained(spec: &str) -> Model {
         let spec: PipelineSpec = spec.parse().unwrap();
-        let cfg = TrainConfig { kmeans_iters: 10, ..TrainConfig::default() };
-        train(&spec, &features(), "abc", &cfg, TrainingSummary::default(), |_| {}, |_| {}).unwrap()
+        let cfg = crate::train::TrainConfig { kmeans_iters: 10, ..Default::default() };
+        crate::train::train(&spec, &features()[..], "abc", &cfg, TrainingSummary::default(), &|_| {}).unwrap()
     }
 
     #[test]
@@ -488,8 +388,8 @@ mod tests {
         assert!(err(&flipped).contains("checksum"));
         assert!(err(b"hello, this is not a model at all, really").contains("not a vpr model"));
         let m = Model::from_bytes(&bytes).unwrap();
-        assert!(m.check_backbone("xfeat", "abc").unwrap_err().to_string().contains("trained on effnet-lite0"));
-        assert!(m.check_backbone("effnet-lite0", "xyz").unwrap_err().to_string().contains("differ"));
-        m.check_backbone("effnet-lite0", "abc").unwrap();
+        assert!(m.check_backbone(BackboneKind::Xfeat, "abc").unwrap_err().to_string().contains("trained on effnet-lite0"));
+        assert!(m.check_backbone(BackboneKind::EffnetLite0, "xyz").unwrap_err().to_string().contains("differ"));
+        m.check_backbone(BackboneKind::EffnetLite0, "abc").unwrap();
     }
 }

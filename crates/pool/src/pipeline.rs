@@ -16,21 +16,16 @@
 //! * reduction: `none`, `pca(D)`, `pca-w(D)` (whitened), and for SPVP `patch-pca(D)` /
 //!   `patch-pca-w(D)` (one PCA per pyramid patch, D each, as in the paper).
 //!
-//! A bare method name selects documented defaults ([`PipelineSpec::preset`]).
+//! A bare name picks a named preset ([`PRESETS`], as hloc names its configurations); a preset
+//! name with a pooling term's arguments (`spvp(1,2;k=64)`, `vlad(k=16)`) keeps the preset's other
+//! stages.
 
 use crate::error::{PoolError, Result};
 use crate::methods::PoolingMethod;
 use serde::{Deserialize, Serialize};
 use std::fmt;
 use std::str::FromStr;
-
-/// Which map of the backbone the local features come from.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-pub enum Layer {
-    S16,
-    S8,
-    Keypoints,
-}
+pub use vpr_core::{BackboneKind, ExtractConfig, Layer, Mode};
 
 /// How many locations are kept.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -55,10 +50,11 @@ pub enum Reduction {
     PatchPca { dim: usize, whiten: bool },
 }
 
-/// A whole pipeline: image -> local features -> pooled -> reduced descriptor.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+/// A whole pipeline: image -> local features -> pooled -> reduced descriptor. It serialises as
+/// its canonical string, so a file that records a pipeline holds one source of truth.
+#[derive(Debug, Clone, PartialEq)]
 pub struct PipelineSpec {
-    pub backbone: String,
+    pub backbone: BackboneKind,
     pub layer: Layer,
     pub selection: Selection,
     pub local: LocalTransform,
@@ -68,6 +64,19 @@ pub struct PipelineSpec {
     pub reduction: Reduction,
 }
 
+impl Serialize for PipelineSpec {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> std::result::Result<S::Ok, S::Error> {
+        s.serialize_str(&self.to_string())
+    }
+}
+
+impl<'de> Deserialize<'de> for PipelineSpec {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> std::result::Result<Self, D::Error> {
+        let s = String::deserialize(d)?;
+        s.parse().map_err(serde::de::Error::custom)
+    }
+}
+
 fn perr(input: &str, reason: impl Into<String>) -> PoolError {
     PoolError::Parse { input: input.to_string(), reason: reason.into() }
 }
@@ -75,50 +84,97 @@ fn perr(input: &str, reason: impl Into<String>) -> PoolError {
 /// Default codebook size (the paper's 256 words).
 pub const DEFAULT_K: usize = 256;
 
+/// A named pipeline.
+#[derive(Debug, Clone, Copy)]
+pub struct Preset {
+    pub name: &'static str,
+    pub pipeline: &'static str,
+    pub about: &'static str,
+}
+
+/// Every named pipeline, the one table behind bare names on the command line, in reports and in
+/// `--help`. Codebook methods use DELF-style features (top 1000 stride-16 cells, PCA to 40-D,
+/// 256 words); codebook-free ones pool the raw stride-16 activations of every location.
+pub const PRESETS: &[Preset] = &[
+    Preset {
+        name: "spvp",
+        pipeline: "effnet-lite0/s16/top1000/pca40 | spvp(1,2,4;k=256) | pca-w(2048)",
+        about: "the paper's SPVP: VLAD of the whole image, 2x2 and 4x4 patches, concatenated, PCA-whitened",
+    },
+    Preset {
+        name: "vlad",
+        pipeline: "effnet-lite0/s16/top1000/pca40 | vlad(k=256) | pca-w(2048)",
+        about: "VLAD (Jégou et al. 2010) with intra- and power-normalisation, PCA-whitened",
+    },
+    Preset {
+        name: "netvlad-soft",
+        pipeline: "effnet-lite0/s16/top1000/pca40 | netvlad-soft(alpha=100;k=256) | pca-w(2048)",
+        about: "NetVLAD's soft-assignment aggregation on a fixed codebook, PCA-whitened",
+    },
+    Preset {
+        name: "mop",
+        pipeline: "effnet-lite0/s16/top1000/pca40 | mop(1,2,4;k=256) | pca-w(2048)",
+        about: "multi-scale orderless pooling (Gong et al. 2014): patch VLADs summed per level",
+    },
+    Preset {
+        name: "bow",
+        pipeline: "effnet-lite0/s16/top1000/pca40 | bow(k=256) | none",
+        about: "bag of visual words with TF-IDF",
+    },
+    Preset { name: "gem", pipeline: "effnet-lite0/s16/all/raw | gem(p=3) | none", about: "generalised-mean pooling" },
+    Preset { name: "spoc", pipeline: "effnet-lite0/s16/all/raw | spoc | none", about: "sum pooling" },
+    Preset { name: "mac", pipeline: "effnet-lite0/s16/all/raw | mac | none", about: "max pooling" },
+    Preset { name: "rmac", pipeline: "effnet-lite0/s16/all/raw | rmac(l=3) | none", about: "regional max pooling" },
+];
+
+/// The preset called `name`.
+pub fn preset(name: &str) -> Option<&'static Preset> {
+    PRESETS.iter().find(|p| p.name == name)
+}
+
 impl PipelineSpec {
-    /// The defaults behind a bare method name, on `effnet-lite0`:
-    /// codebook methods use DELF-style features (`top1000/pca40`), codebook-free ones pool the raw
-    /// stride-16 activations of every location; SPVP and VLAD-family outputs are PCA-whitened to
-    /// 2048 (the paper's largest reduction), the others are left as they are.
+    /// The preset of a pooling method's name (see [`PRESETS`]), with the method's own parameters.
     pub fn preset(method: PoolingMethod) -> PipelineSpec {
-        let codebook = method.needs_codebook();
-        let reduction = match method {
-            PoolingMethod::Spvp { .. } | PoolingMethod::Vlad | PoolingMethod::NetVladSoft { .. } | PoolingMethod::Mop { .. } => {
-                Reduction::Pca { dim: 2048, whiten: true }
-            }
-            _ => Reduction::None,
-        };
-        PipelineSpec {
-            backbone: "effnet-lite0".into(),
-            layer: Layer::S16,
-            selection: if codebook { Selection::TopK(1000) } else { Selection::All },
-            local: if codebook { LocalTransform::Pca(40) } else { LocalTransform::Raw },
-            pooling: method,
-            k: DEFAULT_K,
-            reduction,
-        }
+        let p = preset(method.name()).expect("every pooling method has a preset");
+        let mut spec: PipelineSpec = p.pipeline.parse().expect("presets parse");
+        spec.pooling = method;
+        spec
     }
 
     /// Whether a codebook is trained for this pipeline.
     pub fn needs_codebook(&self) -> bool {
         self.pooling.needs_codebook()
     }
+
+    /// How the backbone must extract local features for this pipeline.
+    pub fn extract_config(&self, max_side: u32) -> ExtractConfig {
+        ExtractConfig {
+            top_k: match self.selection {
+                Selection::TopK(k) => k,
+                Selection::All => usize::MAX,
+            },
+            max_side,
+            mode: self.layer.mode(),
+            normalize: self.local != LocalTransform::Raw,
+            upscale_to: None,
+        }
+    }
+
+    /// This pipeline on another backbone; the layer follows the backbone (EfficientNets have
+    /// `s16`, XFeat `kp` or `s8`), so presets work for every backbone.
+    pub fn for_backbone(&self, backbone: BackboneKind) -> PipelineSpec {
+        let mut s = self.clone();
+        s.backbone = backbone;
+        s.layer = backbone.layer_or_default(self.layer);
+        s
+    }
 }
 
-fn parse_local(s: &str, input: &str, spec_backbone: &str) -> Result<(Layer, Selection, LocalTransform)> {
+fn parse_local(s: &str, input: &str, backbone: BackboneKind) -> Result<(Layer, Selection, LocalTransform)> {
     let parts: Vec<&str> = s.split('/').map(str::trim).collect();
     let layer = match parts.get(1).copied() {
-        None => {
-            if spec_backbone == "xfeat" {
-                Layer::Keypoints
-            } else {
-                Layer::S16
-            }
-        }
-        Some("s16") => Layer::S16,
-        Some("s8") => Layer::S8,
-        Some("kp") => Layer::Keypoints,
-        Some(other) => return Err(perr(input, format!("unknown layer {other:?} (s16, s8 or kp)"))),
+        None => backbone.default_layer(),
+        Some(l) => Layer::parse(l).ok_or_else(|| perr(input, format!("unknown layer {l:?} (s16, s8 or kp)")))?,
     };
     let selection = match parts.get(2).copied() {
         None => Selection::TopK(1000),
@@ -136,11 +192,7 @@ fn parse_local(s: &str, input: &str, spec_backbone: &str) -> Result<(Layer, Sele
     if parts.len() > 4 {
         return Err(perr(input, "too many '/' parts in the local-feature stage"));
     }
-    match (spec_backbone, layer) {
-        ("xfeat", Layer::S16) => return Err(perr(input, "xfeat has no s16 map (use s8 or kp)")),
-        (b, Layer::S8 | Layer::Keypoints) if b != "xfeat" => return Err(perr(input, format!("{b} features come from s16"))),
-        _ => {}
-    }
+    backbone.check_layer(layer).map_err(|e| perr(input, e))?;
     Ok((layer, selection, local))
 }
 
@@ -185,22 +237,22 @@ impl FromStr for PipelineSpec {
     fn from_str(input: &str) -> Result<Self> {
         let stages: Vec<&str> = input.split('|').map(str::trim).collect();
         if stages.len() == 1 {
-            let method: PoolingMethod = stages[0].parse()?;
-            return Ok(PipelineSpec::preset(method));
+            return from_preset(input);
         }
         if stages.len() != 3 {
-            return Err(perr(input, "expected `local features | pooling | reduction`"));
+            return Err(perr(input, "expected `local features | pooling | reduction` or a preset name"));
         }
-        let backbone = stages[0].split('/').next().unwrap_or("").trim().to_string();
-        if !["effnet-lite0", "effnet-lite2", "xfeat"].contains(&backbone.as_str()) {
-            return Err(perr(input, format!("unknown backbone {backbone:?} (effnet-lite0, effnet-lite2, xfeat)")));
-        }
-        let (layer, selection, local) = parse_local(stages[0], input, &backbone)?;
+        let backbone: BackboneKind =
+            stages[0].split('/').next().unwrap_or("").parse().map_err(|e: String| perr(input, e))?;
+        let (layer, selection, local) = parse_local(stages[0], input, backbone)?;
         let (method, k) = split_k(stages[1], input)?;
         let pooling: PoolingMethod = method.parse()?;
         let reduction = parse_reduction(stages[2], input)?;
         if matches!(reduction, Reduction::PatchPca { .. }) && !matches!(pooling, PoolingMethod::Spvp { .. }) {
             return Err(perr(input, "patch-pca applies to spvp only"));
+        }
+        if k.is_some() && !pooling.needs_codebook() {
+            return Err(perr(input, format!("{} has no codebook; k= does not apply", pooling.name())));
         }
         let k = k.unwrap_or(DEFAULT_K);
         if pooling.needs_codebook() && k < 2 {
@@ -210,13 +262,31 @@ impl FromStr for PipelineSpec {
     }
 }
 
+/// A preset name, optionally with the arguments of its pooling term: `spvp`, `vlad(k=16)`,
+/// `spvp(1,2;k=64)`, `gem(p=4)` — the preset's other stages are kept.
+fn from_preset(input: &str) -> Result<PipelineSpec> {
+    let term = input.trim();
+    let (method, k) = split_k(term, input)?;
+    let pooling: PoolingMethod = method.parse().map_err(|_| {
+        let names: Vec<&str> = PRESETS.iter().map(|p| p.name).collect();
+        perr(input, format!("not a pipeline string and not a preset name (presets: {})", names.join(", ")))
+    })?;
+    let mut spec = PipelineSpec::preset(pooling);
+    if let Some(k) = k {
+        if !spec.needs_codebook() {
+            return Err(perr(input, format!("{} has no codebook; k= does not apply", spec.pooling.name())));
+        }
+        if k < 2 {
+            return Err(perr(input, "a codebook needs k >= 2 words"));
+        }
+        spec.k = k;
+    }
+    Ok(spec)
+}
+
 impl fmt::Display for PipelineSpec {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        let layer = match self.layer {
-            Layer::S16 => "s16",
-            Layer::S8 => "s8",
-            Layer::Keypoints => "kp",
-        };
+        let layer = self.layer.name();
         let sel = match self.selection {
             Selection::TopK(k) => format!("top{k}"),
             Selection::All => "all".into(),
@@ -269,6 +339,24 @@ mod tests {
         assert_eq!(p.to_string(), "effnet-lite0/s16/top1000/pca40 | spvp(1,2,4;k=256) | pca-w(2048)");
         let g: PipelineSpec = "gem".parse().unwrap();
         assert_eq!(g.to_string(), "effnet-lite0/s16/all/raw | gem(p=3) | none");
+    }
+
+    #[test]
+    fn presets_with_arguments_and_other_backbones() {
+        let v: PipelineSpec = "vlad(k=16)".parse().unwrap();
+        assert_eq!(v.to_string(), "effnet-lite0/s16/top1000/pca40 | vlad(k=16) | pca-w(2048)");
+        let s: PipelineSpec = "spvp(1,2;k=32)".parse().unwrap();
+        assert_eq!(s.to_string(), "effnet-lite0/s16/top1000/pca40 | spvp(1,2;k=32) | pca-w(2048)");
+        assert!("gem(k=3)".parse::<PipelineSpec>().is_err());
+        for p in PRESETS {
+            let spec: PipelineSpec = p.name.parse().unwrap();
+            assert_eq!(spec.to_string(), p.pipeline, "preset {} is canonical", p.name);
+        }
+        let gem: PipelineSpec = "gem".parse().unwrap();
+        let x = gem.for_backbone(BackboneKind::Xfeat);
+        assert_eq!(x.to_string(), "xfeat/kp/all/raw | gem(p=3) | none");
+        assert_eq!(x.to_string().parse::<PipelineSpec>().unwrap(), x);
+        assert_eq!(x.extract_config(640).mode, Mode::Sparse);
     }
 
     #[test]

@@ -7,7 +7,7 @@ use serde::Serialize;
 
 /// The kinds of failure, each with a fixed status and a stable machine-readable code.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum Kind {
+pub enum ErrorCode {
     /// The upload exceeds the configured maximum size (413).
     TooLarge,
     /// The bytes are not an image we can decode, or the image exceeds the decode limits (400).
@@ -28,31 +28,31 @@ pub enum Kind {
     Internal,
 }
 
-impl Kind {
+impl ErrorCode {
     pub fn status(self) -> StatusCode {
         match self {
-            Kind::TooLarge => StatusCode::PAYLOAD_TOO_LARGE,
-            Kind::BadImage | Kind::BadRequest => StatusCode::BAD_REQUEST,
-            Kind::UnsupportedMediaType => StatusCode::UNSUPPORTED_MEDIA_TYPE,
-            Kind::NotFound => StatusCode::NOT_FOUND,
-            Kind::Overloaded | Kind::Timeout => StatusCode::SERVICE_UNAVAILABLE,
-            Kind::UploadTimeout => StatusCode::REQUEST_TIMEOUT,
-            Kind::Internal => StatusCode::INTERNAL_SERVER_ERROR,
+            ErrorCode::TooLarge => StatusCode::PAYLOAD_TOO_LARGE,
+            ErrorCode::BadImage | ErrorCode::BadRequest => StatusCode::BAD_REQUEST,
+            ErrorCode::UnsupportedMediaType => StatusCode::UNSUPPORTED_MEDIA_TYPE,
+            ErrorCode::NotFound => StatusCode::NOT_FOUND,
+            ErrorCode::Overloaded | ErrorCode::Timeout => StatusCode::SERVICE_UNAVAILABLE,
+            ErrorCode::UploadTimeout => StatusCode::REQUEST_TIMEOUT,
+            ErrorCode::Internal => StatusCode::INTERNAL_SERVER_ERROR,
         }
     }
 
     /// The code in the JSON body and the `kind` label of the error metric.
     pub fn code(self) -> &'static str {
         match self {
-            Kind::TooLarge => "too_large",
-            Kind::BadImage => "bad_image",
-            Kind::BadRequest => "bad_request",
-            Kind::UnsupportedMediaType => "unsupported_media_type",
-            Kind::NotFound => "not_found",
-            Kind::Overloaded => "overloaded",
-            Kind::Timeout => "timeout",
-            Kind::UploadTimeout => "upload_timeout",
-            Kind::Internal => "internal",
+            ErrorCode::TooLarge => "too_large",
+            ErrorCode::BadImage => "bad_image",
+            ErrorCode::BadRequest => "bad_request",
+            ErrorCode::UnsupportedMediaType => "unsupported_media_type",
+            ErrorCode::NotFound => "not_found",
+            ErrorCode::Overloaded => "overloaded",
+            ErrorCode::Timeout => "timeout",
+            ErrorCode::UploadTimeout => "upload_timeout",
+            ErrorCode::Internal => "internal",
         }
     }
 }
@@ -60,12 +60,12 @@ impl Kind {
 /// An error answer: a kind and a message naming the problem.
 #[derive(Debug)]
 pub struct ApiError {
-    pub kind: Kind,
+    pub kind: ErrorCode,
     pub message: String,
 }
 
 impl ApiError {
-    pub fn new(kind: Kind, message: impl Into<String>) -> Self {
+    pub fn new(kind: ErrorCode, message: impl Into<String>) -> Self {
         ApiError { kind, message: message.into() }
     }
 }
@@ -90,7 +90,7 @@ impl IntoResponse for ApiError {
         })
         .unwrap_or_else(|_| b"{\"error\":{\"code\":\"internal\"}}".to_vec());
         let mut resp = (status, [(header::CONTENT_TYPE, "application/json")], body).into_response();
-        if self.kind == Kind::Overloaded {
+        if self.kind == ErrorCode::Overloaded {
             // Tell well-behaved clients when to come back instead of hammering a full queue.
             resp.headers_mut().insert(header::RETRY_AFTER, HeaderValue::from_static("1"));
         }

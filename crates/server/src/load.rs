@@ -42,12 +42,7 @@ pub struct LoadReport {
 }
 
 fn percentile(sorted: &[f64], p: f64) -> f64 {
-    if sorted.is_empty() {
-        return f64::NAN;
-    }
-    // Nearest-rank percentile: the smallest latency at or above p% of the requests.
-    let rank = ((p / 100.0) * sorted.len() as f64).ceil().max(1.0) as usize;
-    sorted[rank.min(sorted.len()) - 1]
+    vpr_core::stats::nearest_rank(sorted, p)
 }
 
 /// Runs the load test. Each client stops issuing requests at `duration` (a request in flight

@@ -60,7 +60,7 @@ struct Inner {
 }
 
 /// The service's metrics; cheap to update from any task.
-pub struct Metrics {
+pub struct HttpMetrics {
     started: Instant,
     inner: Mutex<Inner>,
     /// Locate requests admitted and not yet answered (waiting for a worker or running).
@@ -69,9 +69,9 @@ pub struct Metrics {
     pub running: AtomicI64,
 }
 
-impl Default for Metrics {
+impl Default for HttpMetrics {
     fn default() -> Self {
-        Metrics { started: Instant::now(), inner: Mutex::default(), admitted: AtomicI64::new(0), running: AtomicI64::new(0) }
+        HttpMetrics { started: Instant::now(), inner: Mutex::default(), admitted: AtomicI64::new(0), running: AtomicI64::new(0) }
     }
 }
 
@@ -81,7 +81,7 @@ fn esc(s: &str) -> String {
     s.replace('\\', "\\\\").replace('"', "\\\"").replace('\n', "\\n")
 }
 
-impl Metrics {
+impl HttpMetrics {
     fn lock(&self) -> std::sync::MutexGuard<'_, Inner> {
         // A panic while holding the lock leaves plain counters behind: still usable.
         self.inner.lock().unwrap_or_else(|p| p.into_inner())
@@ -180,7 +180,7 @@ mod tests {
 
     #[test]
     fn histogram_is_cumulative_and_counts_everything() {
-        let m = Metrics::default();
+        let m = HttpMetrics::default();
         m.record_request("/v1/locate", "POST", 200, 0.003, None);
         m.record_request("/v1/locate", "POST", 200, 0.2, None);
         m.record_request("/v1/locate", "POST", 413, 100.0, Some("too_large"));

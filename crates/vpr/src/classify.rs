@@ -4,7 +4,7 @@
 use anyhow::{bail, Result};
 use clap::Args;
 use std::path::{Path, PathBuf};
-use vpr_backbone::{image_tensor, store, Backbone, Head, Kind, SessionOptions};
+use vpr_backbone::{image_tensor, store, Backbone, BackboneKind, Head, SessionOptions};
 
 #[derive(Args)]
 pub struct ClassifyArgs {
@@ -51,8 +51,8 @@ pub fn run(home: &Path, a: ClassifyArgs) -> Result<()> {
     }
     let mut nets = Vec::new();
     for name in &a.backbone {
-        let kind = Kind::parse(name)?;
-        if kind == Kind::Xfeat {
+        let kind: BackboneKind = name.parse().map_err(anyhow::Error::msg)?;
+        if kind == BackboneKind::Xfeat {
             bail!("xfeat is a local-feature network without a classifier");
         }
         nets.push(Backbone::load(home, kind, Head::Logits, opts)?);

@@ -1,23 +1,30 @@
 //! `vpr eval`: several pooling pipelines side by side on one dataset, per backbone, on local
 //! features extracted once (and cached on disk, so another run with other pooling settings never
 //! runs the CNN), scored with vpr-eval and written as a report folder.
+//!
+//! Memory stays bounded: features are streamed from the cache (never all held at once), each
+//! pipeline trains on at most `--train-images` database images, and only the (reduced)
+//! descriptors are kept. Each pipeline's results are written as soon as it finishes, with a
+//! record of what they depend on, so a rerun skips finished pipelines and a crash loses at most
+//! the one in flight.
 
 use crate::inputs::progress;
 use anyhow::{bail, Context, Result};
 use clap::Args;
-use rayon::prelude::*;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
-use vpr_backbone::local::{extract_batch, prepare, ExtractConfig, LocalFeatures, Mode};
-use vpr_backbone::{Backbone, Head, Kind, SessionOptions};
-use vpr_eval::cache::{Entry, ExtractKey, FeatureCache};
-use vpr_eval::import::{self, Format};
+use vpr_backbone::{Backbone, BackboneKind, Head, SessionOptions};
+use vpr_core::memory::{human_bytes, Budget};
+use vpr_core::{ExtractConfig, LocalFeatures, Mode};
+use vpr_data::feature_cache::{Entry, ExtractKey, FeatureCache};
+use vpr_dataset::import::{self, Format};
+use vpr_dataset::subset::{self, Reason};
+use vpr_dataset::{Dataset, TruthSource};
 use vpr_eval::methods::{self, RunConfig, Stage};
+use vpr_eval::report::resume::{self, MethodRecord};
 use vpr_eval::report::{self, figures, files, ExtractionSummary, FailedMethod, InputSummary, MethodReport, RunReport};
-use vpr_eval::subset::{self, Reason};
-use vpr_eval::{Dataset, TruthSource};
-use vpr_pool::model::TrainConfig;
+use vpr_pool::train::{FeatureSource, TrainConfig, TrainEvent};
 use vpr_pool::pipeline::PipelineSpec;
 
 #[derive(Args)]
@@ -81,9 +88,24 @@ pub struct EvalArgs {
     /// `IVF16,PQ32+R` measure the recall lost to compression on the same descriptors.
     #[arg(long, default_value = "Flat")]
     index_factory: String,
+    /// Database images each pipeline trains on at most (a seeded sample; the rest are only
+    /// described).
+    #[arg(long, default_value_t = vpr_pool::train::DEFAULT_MAX_IMAGES)]
+    train_images: usize,
     /// Local features sampled for codebooks.
     #[arg(long, default_value_t = 10_000_000)]
     codebook_samples: usize,
+    /// Memory budget in GB (default: 90 % of what the machine has available); a stage that
+    /// would not fit stops with an error naming a setting that fits.
+    #[arg(long)]
+    memory_gb: Option<f64>,
+    /// Positives must look within this many degrees of the query's heading, where headings are
+    /// known (default: 45 on leave-one-out sets with headings, ignored otherwise).
+    #[arg(long)]
+    heading_tolerance: Option<f64>,
+    /// Run every pipeline again even if the report folder holds its finished results.
+    #[arg(long)]
+    rerun: bool,
     #[arg(long, default_value_t = 25)]
     kmeans_iters: usize,
     /// Queries shown in each qualitative grid.
@@ -157,26 +179,66 @@ fn load_dataset(a: &EvalArgs) -> Result<(Dataset, PathBuf, String)> {
     let rel = |p: &Path| p.strip_prefix(&root).map(|r| r.to_string_lossy().replace('\\', "/")).unwrap_or_default();
     let fmt = a.format.as_deref().map(parse_format).transpose()?.unwrap_or(Format::Sequence { tolerance: 0 });
     let ds = match &fmt {
-        Format::Sequence { tolerance } => vpr_eval::import::sequence::import(&root, &rel(&db), &rel(&q), *tolerance)?,
-        Format::AtFilenames => vpr_eval::import::at_names::import_folders(&root, &rel(&db), &rel(&q))?,
+        Format::Sequence { tolerance } => vpr_dataset::import::sequence::import(&root, &rel(&db), &rel(&q), *tolerance)?,
+        Format::AtFilenames => vpr_dataset::import::at_names::import_folders(&root, &rel(&db), &rel(&q))?,
         other => bail!("--db/--queries take --format sequence[:TOL] or at-names, not {other:?}"),
     };
     ds.validate()?;
     Ok((ds, root, format!("{fmt:?}")))
 }
 
-/// Extraction of one backbone in one mode, through the cache.
+/// Extraction of one backbone in one mode, through the cache: which images have features there
+/// (by cache key), which failed and why. Features are read from the cache when needed, never
+/// all held in memory.
 struct Extracted {
-    /// Per image of the list: features, an error message, or None (not attempted: missing).
-    results: Vec<Option<std::result::Result<LocalFeatures, String>>>,
+    cache: FeatureCache,
+    /// Per image of the list: its cache key (None: the file is missing or cannot be stat'ed).
+    keys: Vec<Option<String>>,
+    /// Per image: why it has no features, if it has none.
+    errors: Vec<Option<String>>,
+    /// Features the cache could not store (a full disk), kept here so the run goes on.
+    spilled: std::sync::Mutex<BTreeMap<usize, LocalFeatures>>,
     summary: ExtractionSummary,
     weights_sha256: String,
+}
+
+impl Extracted {
+    fn features(&self, image: usize) -> Result<LocalFeatures> {
+        if let Some(f) = self.spilled.lock().unwrap_or_else(|p| p.into_inner()).get(&image) {
+            return Ok(f.clone());
+        }
+        let key = self.keys[image].as_ref().context("image has no cache key")?;
+        match self.cache.load(key) {
+            Some(Entry::Features(f)) => Ok(f),
+            Some(Entry::Failed(m)) => bail!("{m}"),
+            None => bail!("the feature cache lost an entry ({key}); rerun to extract it again"),
+        }
+    }
+}
+
+/// The images of one set (database or queries, by position in the subset), read from an
+/// extraction.
+struct CacheSource<'a> {
+    ex: &'a Extracted,
+    /// Per item: its index in the image list.
+    images: Vec<usize>,
+    paths: &'a [PathBuf],
+}
+
+impl FeatureSource for CacheSource<'_> {
+    fn len(&self) -> usize {
+        self.images.len()
+    }
+    fn get(&self, i: usize) -> Result<LocalFeatures> {
+        let img = self.images[i];
+        self.ex.features(img).with_context(|| format!("{}: local features", self.paths[img].display()))
+    }
 }
 
 #[allow(clippy::too_many_arguments)]
 fn extract_cached(
     home: &Path,
-    kind: Kind,
+    kind: BackboneKind,
     mode: Mode,
     top_k: Option<usize>,
     paths: &[Option<PathBuf>],
@@ -184,141 +246,105 @@ fn extract_cached(
     a: &EvalArgs,
 ) -> Result<Extracted> {
     let t0 = Instant::now();
-    let wpath = vpr_backbone::store::weights_path(home, kind.name());
-    let wbytes = std::fs::read(&wpath).with_context(|| format!("{}: weights missing (run `vpr models fetch`)", wpath.display()))?;
-    let weights_sha256 = vpr_backbone::store::sha256_hex(&wbytes);
-    drop(wbytes);
-    let mode_name = if mode == Mode::Sparse { "sparse" } else { "dense" };
+    let weights_sha256 = vpr_backbone::store::weights_sha256(home, kind.name())?;
     let key = ExtractKey {
         backbone: kind.name().into(),
         weights_sha256: weights_sha256.clone(),
-        mode: mode_name.into(),
+        mode: mode.name().into(),
         max_side: a.max_side,
         upscale_to: a.upscale_to,
         top_k,
     };
     let cache = FeatureCache::new(cache_root, &key);
-    let mut results: Vec<Option<std::result::Result<LocalFeatures, String>>> = vec![None; paths.len()];
-    let mut todo: Vec<(usize, PathBuf, String)> = Vec::new();
-    let (mut from_cache, mut extracted) = (0usize, 0usize);
+    let mut keys: Vec<Option<String>> = vec![None; paths.len()];
+    let mut errors: Vec<Option<String>> = vec![None; paths.len()];
+    let mut todo: Vec<usize> = Vec::new();
+    let mut from_cache = 0usize;
     for (i, p) in paths.iter().enumerate() {
         let Some(p) = p else { continue };
         match cache.key(p) {
-            Err(e) => results[i] = Some(Err(format!("{}: {e}", p.display()))),
-            Ok(k) => match cache.load(&k) {
-                Some(Entry::Features(f)) => {
-                    results[i] = Some(Ok(f));
+            Err(e) => errors[i] = Some(format!("{}: {e}", p.display())),
+            Ok(k) => {
+                if cache.contains(&k) {
                     from_cache += 1;
+                    if let Some(Entry::Failed(m)) = cache.load_failure(&k) {
+                        errors[i] = Some(m);
+                    }
+                } else {
+                    todo.push(i);
                 }
-                Some(Entry::Failed(m)) => {
-                    results[i] = Some(Err(m));
-                    from_cache += 1;
-                }
-                None => todo.push((i, p.clone(), k)),
-            },
+                keys[i] = Some(k);
+            }
         }
     }
+    let spilled = std::sync::Mutex::new(BTreeMap::new());
     let loaded = !todo.is_empty();
+    let mut extracted = 0usize;
     if loaded {
         let mut opts = SessionOptions::default();
         if let Some(t) = a.threads {
             opts.threads = t;
         }
         let mut net = Backbone::load(home, kind, Head::LocalFeatures, opts)?;
-        let cfg = ExtractConfig { top_k: top_k.unwrap_or(usize::MAX), max_side: a.max_side, mode, normalize: false };
-        let bar = progress(todo.len(), &format!("{} {mode_name} features", kind.name()));
-        for chunk in todo.chunks(a.batch.max(1)) {
-            // Decode and resize in parallel; the network then runs per group of equal size.
-            let prepared: Vec<std::result::Result<vpr_backbone::local::Prepared, String>> = chunk
-                .par_iter()
-                .map(|(_, p, _)| {
-                    let img = vpr_data::load_rgb(p, vpr_data::ImageLimits::default()).map_err(|e| e.to_string())?;
-                    let img = match a.upscale_to {
-                        Some(u) if img.width().max(img.height()) < u => {
-                            let s = u as f64 / img.width().max(img.height()) as f64;
-                            let (w, h) = (((img.width() as f64 * s).round() as u32).max(1), ((img.height() as f64 * s).round() as u32).max(1));
-                            image::imageops::resize(&img, w, h, image::imageops::FilterType::CatmullRom)
-                        }
-                        _ => img,
-                    };
-                    Ok(prepare(&img, a.max_side))
-                })
-                .collect();
-            let mut dims: Vec<_> = prepared.iter().filter_map(|p| p.as_ref().ok().map(|p| p.tensor.dim())).collect();
-            dims.sort();
-            dims.dedup();
-            for dim in dims {
-                let group: Vec<usize> = (0..chunk.len()).filter(|&j| prepared[j].as_ref().is_ok_and(|p| p.tensor.dim() == dim)).collect();
-                let refs: Vec<&vpr_backbone::local::Prepared> = group.iter().map(|&j| prepared[j].as_ref().unwrap()).collect();
-                let feats = extract_batch(&mut net, &refs, cfg)?;
-                for (&j, f) in group.iter().zip(feats) {
-                    let (i, _, k) = &chunk[j];
+        let cfg = ExtractConfig { top_k: top_k.unwrap_or(usize::MAX), max_side: a.max_side, mode, normalize: false, upscale_to: a.upscale_to };
+        let bar = progress(todo.len(), &format!("{} {} features", kind.name(), mode.name()));
+        let todo_paths: Vec<PathBuf> = todo.iter().map(|&i| paths[i].clone().expect("listed images exist")).collect();
+        let mut warned = false;
+        vpr_backbone::pipeline::extract_images(&mut net, &todo_paths, cfg, a.batch.max(1), vpr_data::ImageLimits::default(), |j, r| {
+            let i = todo[j];
+            let k = keys[i].as_ref().expect("a key for every image to extract");
+            match r {
+                Ok(f) => {
                     if let Err(e) = cache.store(k, &f) {
-                        bar.suspend(|| eprintln!("warning: cannot write the feature cache ({e}); going on without it"));
+                        if !warned {
+                            bar.suspend(|| eprintln!("warning: cannot write the feature cache ({e}); keeping features in memory"));
+                            warned = true;
+                        }
+                        spilled.lock().unwrap_or_else(|p| p.into_inner()).insert(i, f);
                     }
-                    results[*i] = Some(Ok(f));
                     extracted += 1;
                 }
-            }
-            for (j, p) in prepared.iter().enumerate() {
-                if let Err(e) = p {
-                    let (i, _, k) = &chunk[j];
+                Err(e) => {
                     // Decoding failures are cached too: a second run needs no network for them.
-                    let _ = cache.store_failure(k, e);
-                    results[*i] = Some(Err(e.clone()));
+                    let _ = cache.store_failure(k, &e);
+                    errors[i] = Some(e);
                 }
             }
-            bar.inc(chunk.len() as u64);
-        }
+            bar.inc(1);
+            Ok(())
+        })?;
         bar.finish_and_clear();
     }
-    let ok: Vec<&LocalFeatures> = results.iter().flatten().filter_map(|r| r.as_ref().ok()).collect();
-    let failed = results.iter().flatten().filter(|r| r.is_err()).count();
-    let summary = ExtractionSummary {
-        backbone: kind.name().into(),
-        mode: mode_name.into(),
-        top_k,
-        max_side: a.max_side,
-        upscale_to: a.upscale_to,
-        images: paths.iter().flatten().count(),
-        extracted,
-        from_cache,
-        failed,
-        backbone_loaded: loaded,
-        seconds: t0.elapsed().as_secs_f64(),
-        mean_features_per_image: ok.iter().map(|f| f.len()).sum::<usize>() as f64 / ok.len().max(1) as f64,
+    let images = paths.iter().flatten().count();
+    let failed = errors.iter().flatten().count();
+    // The mean feature count from a sample of entries (reading every entry would cost a pass).
+    let sample: Vec<usize> = (0..paths.len()).filter(|&i| keys[i].is_some() && errors[i].is_none()).take(256).collect();
+    let ex = Extracted {
+        cache,
+        keys,
+        errors,
+        spilled,
+        summary: ExtractionSummary {
+            backbone: kind.name().into(),
+            mode: mode.name().into(),
+            top_k,
+            max_side: a.max_side,
+            upscale_to: a.upscale_to,
+            images,
+            extracted,
+            from_cache,
+            failed,
+            backbone_loaded: loaded,
+            seconds: 0.0,
+            mean_features_per_image: 0.0,
+        },
+        weights_sha256,
     };
-    Ok(Extracted { results, summary, weights_sha256 })
-}
-
-/// A pipeline string, or a preset name with an optional codebook size: `vlad(k=16)`,
-/// `spvp(1,2;k=64)` (the preset's other defaults kept).
-fn parse_pipeline(arg: &str) -> Result<PipelineSpec> {
-    if arg.contains('|') || !arg.contains("k=") {
-        return Ok(arg.parse()?);
-    }
-    let (open, close) = (arg.find('('), arg.rfind(')'));
-    let (Some(open), Some(close)) = (open, close) else { bail!("expected name(...;k=N)") };
-    let mut k = None;
-    let mut rest = Vec::new();
-    for part in arg[open + 1..close].split(';').flat_map(|p| p.split(',')).map(str::trim) {
-        match part.strip_prefix("k=") {
-            Some(v) => k = Some(v.parse::<usize>().with_context(|| format!("bad codebook size {v:?}"))?),
-            None if !part.is_empty() => rest.push(part),
-            None => {}
-        }
-    }
-    let name = &arg[..open];
-    let bare = if rest.is_empty() { name.to_string() } else { format!("{name}({})", rest.join(",")) };
-    let mut spec: PipelineSpec = bare.parse()?;
-    if !spec.needs_codebook() {
-        bail!("{name} has no codebook; k= does not apply");
-    }
-    spec.k = k.expect("found above");
-    if spec.k < 2 {
-        bail!("a codebook needs k >= 2 words");
-    }
-    Ok(spec)
+    let counts: Vec<usize> = sample.iter().filter_map(|&i| ex.features(i).ok()).map(|f| f.len()).collect();
+    let mut ex = ex;
+    ex.summary.mean_features_per_image = counts.iter().sum::<usize>() as f64 / counts.len().max(1) as f64;
+    ex.summary.seconds = t0.elapsed().as_secs_f64();
+    Ok(ex)
 }
 
 /// Short label of a pipeline argument: a preset name as given, else its pooling and reduction.
@@ -327,6 +353,19 @@ fn label_of(arg: &str) -> String {
         None => arg.trim().to_string(),
         Some((_, rest)) => rest.split('|').map(str::trim).collect::<Vec<_>>().join(" | "),
     }
+}
+
+/// What identifies a dataset's contents for the resume key: every database and query path with
+/// its position, and the protocol.
+fn dataset_fingerprint(ds: &Dataset) -> String {
+    let mut s = String::new();
+    for (tag, items) in [("db", &ds.db), ("q", &ds.queries)] {
+        for it in items.iter() {
+            s.push_str(&format!("{tag}\u{1f}{}\u{1f}{:?}\u{1f}{:?}\u{1f}{:?}\n", it.path, it.position, it.heading_deg, it.panorama_id));
+        }
+    }
+    s.push_str(&format!("loo={} positives={}", ds.leave_one_out, ds.positives.is_some()));
+    vpr_core::sha256_hex(s.as_bytes())
 }
 
 pub fn run(home: &Path, a: EvalArgs) -> Result<()> {
@@ -342,15 +381,22 @@ pub fn run(home: &Path, a: EvalArgs) -> Result<()> {
         "annotations" => TruthSource::Annotations,
         o => bail!("--truth {o:?}: auto, coordinates or annotations"),
     };
-    let kinds: Vec<Kind> = a.backbones.split(',').map(str::trim).filter(|s| !s.is_empty()).map(Kind::parse).collect::<Result<_>>()?;
+    let kinds: Vec<BackboneKind> = a
+        .backbones
+        .split(',')
+        .map(str::trim)
+        .filter(|s| !s.is_empty())
+        .map(|s| s.parse().map_err(anyhow::Error::msg))
+        .collect::<Result<_>>()?;
     let pipe_args = split_pipelines(&a.pipelines);
     if kinds.is_empty() || pipe_args.is_empty() {
         bail!("need at least one backbone and one pipeline");
     }
     let specs: Vec<(String, PipelineSpec)> = pipe_args
         .iter()
-        .map(|p| Ok((label_of(p), parse_pipeline(p).with_context(|| format!("--pipelines: {p}"))?)))
+        .map(|p| Ok((label_of(p), p.parse::<PipelineSpec>().with_context(|| format!("--pipelines: {p}"))?)))
         .collect::<Result<_>>()?;
+    let memory = Budget::new(a.memory_gb.map(|g| (g * 1e9) as u64));
     let (full, root, format) = load_dataset(&a)?;
     std::fs::create_dir_all(a.out.join("figures")).with_context(|| format!("{}: cannot create the report folder", a.out.display()))?;
     let cache_root = a.cache.clone().unwrap_or_else(|| a.out.parent().unwrap_or(Path::new(".")).join("cache"));
@@ -369,27 +415,54 @@ pub fn run(home: &Path, a: EvalArgs) -> Result<()> {
     } else {
         full
     };
-    eprintln!("{}: {} database images, {} queries ({format})", ds.name, ds.db.len(), ds.queries.len());
+    let protocol = if ds.leave_one_out { "leave-one-out: every database image is a query against the others" } else { "database and queries" };
+    eprintln!("{}: {} database images, {} queries ({format}; {protocol})", ds.name, ds.db.len(), ds.queries.len());
+    if ds.leave_one_out {
+        notes.push("leave-one-out: every database image is a query; its own panorama and panoramas declared identical (same_as) are never matched or counted".into());
+    }
 
-    // Inputs: which files exist; positions where the truth needs them.
+    // The distinct image files: an image listed as database image and as query (leave-one-out,
+    // or a dataset that reuses files) is extracted once.
     let n_db = ds.db.len();
-    let all_items: Vec<&vpr_eval::Item> = ds.db.iter().chain(&ds.queries).collect();
-    let paths: Vec<Option<PathBuf>> = all_items.iter().map(|it| Some(root.join(&it.path)).filter(|p| p.is_file())).collect();
-    let score_cfg = report::ScoreConfig { thresholds: thresholds.clone(), frame_tolerances, truth, max_n: a.top_n, ..Default::default() };
+    let all_items: Vec<&vpr_dataset::Item> = ds.db.iter().chain(&ds.queries).collect();
+    let mut image_of: BTreeMap<PathBuf, usize> = BTreeMap::new();
+    let mut images: Vec<Option<PathBuf>> = Vec::new();
+    let item_image: Vec<usize> = all_items
+        .iter()
+        .map(|it| {
+            let p = root.join(&it.path);
+            *image_of.entry(p.clone()).or_insert_with(|| {
+                images.push(Some(p.clone()).filter(|p| p.is_file()));
+                images.len() - 1
+            })
+        })
+        .collect();
+    let image_paths: Vec<PathBuf> = image_of.iter().fold(vec![PathBuf::new(); images.len()], |mut v, (p, &i)| {
+        v[i] = p.clone();
+        v
+    });
+    let score_cfg = report::ScoreConfig {
+        thresholds: thresholds.clone(),
+        frame_tolerances,
+        truth,
+        heading_tolerance_deg: a.heading_tolerance,
+        max_n: a.top_n,
+        ..Default::default()
+    };
     let sweep_ts = report::score::sweep_thresholds(&ds, &score_cfg).0;
     let needs_pos = subset::needs_positions(&ds, &sweep_ts, truth);
 
-    // Local features, once per backbone and mode (cached).
+    // Local features, once per backbone and mode (cached on disk).
     let mut extraction = Vec::new();
-    let mut features: BTreeMap<(&'static str, bool), Extracted> = BTreeMap::new();
+    let mut features: BTreeMap<(BackboneKind, Mode), Extracted> = BTreeMap::new();
     for &k in &kinds {
-        let own: Vec<PipelineSpec> = specs.iter().map(|(_, s)| methods::for_backbone(s, k.name())).collect();
+        let own: Vec<PipelineSpec> = specs.iter().map(|(_, s)| s.for_backbone(k)).collect();
         for mode in [Mode::Dense, Mode::Sparse] {
-            if !own.iter().any(|s| methods::mode_of(s) == mode) {
+            if !own.iter().any(|s| s.layer.mode() == mode) {
                 continue;
             }
             let top_k = methods::extraction_for(&own, mode);
-            let ex = extract_cached(home, k, mode, top_k, &paths, &cache_root, &a)?;
+            let ex = extract_cached(home, k, mode, top_k, &images, &cache_root, &a)?;
             eprintln!(
                 "{} {}: {} images, {} extracted, {} from cache, {} failed, {:.1} features/image, {:.1} s{}",
                 k.name(),
@@ -403,17 +476,18 @@ pub fn run(home: &Path, a: EvalArgs) -> Result<()> {
                 if ex.summary.backbone_loaded { "" } else { " (network not loaded)" }
             );
             extraction.push(ex.summary.clone());
-            features.insert((k.name(), mode == Mode::Sparse), ex);
+            features.insert((k, mode), ex);
         }
     }
 
     // Exclusions: the same for every method, so all are scored on the same queries.
     let reason = |i: usize| -> Option<Reason> {
-        if paths[i].is_none() {
+        let img = item_image[i];
+        if images[img].is_none() {
             return Some(Reason::Missing);
         }
-        if let Some(err) = features.values().find_map(|e| e.results[i].as_ref().and_then(|r| r.as_ref().err())) {
-            return Some(Reason::Unreadable(err.clone()));
+        if let Some(err) = features.values().find_map(|e| e.errors[img].clone()) {
+            return Some(Reason::Unreadable(err));
         }
         if needs_pos && all_items[i].position.is_none() {
             return Some(Reason::NoPosition);
@@ -445,11 +519,19 @@ pub fn run(home: &Path, a: EvalArgs) -> Result<()> {
     if !geo {
         notes.push("positions are frame indices (or absent), not metres: the position estimate (vpr_geo::estimate_position) is skipped; the top-1 error is in frames".into());
     }
-    if kinds.contains(&Kind::Xfeat) && specs.iter().any(|(_, s)| s.layer == vpr_pool::pipeline::Layer::S16) {
+    if kinds.contains(&BackboneKind::Xfeat) && specs.iter().any(|(_, s)| s.layer == vpr_core::Layer::S16) {
         notes.push("pipelines naming the s16 layer run on XFeat keypoints (kp) for the xfeat backbone".into());
     }
     let sds = &sub.dataset;
     files::write_lists(&a.out, sds)?;
+    // Every ground truth once, for all methods.
+    let truth_lists = report::Truth::new(sds, &score_cfg)?;
+    if let Some(t) = truth_lists.heading_tolerance_deg {
+        notes.push(format!("positives must look within {t} degrees of the query's heading (where both are known)"));
+    }
+    let fingerprint = dataset_fingerprint(sds);
+    let db_images: Vec<usize> = sub.db_map.iter().map(|&i| item_image[i]).collect();
+    let q_images: Vec<usize> = sub.query_map.iter().map(|&q| item_image[n_db + q]).collect();
 
     let mut methods_out: Vec<MethodReport> = Vec::new();
     let mut failed: Vec<FailedMethod> = Vec::new();
@@ -458,66 +540,142 @@ pub fn run(home: &Path, a: EvalArgs) -> Result<()> {
         train: TrainConfig {
             seed: a.seed,
             max_side: a.max_side,
+            max_images: a.train_images,
             max_codebook_features: a.codebook_samples,
             kmeans_iters: a.kmeans_iters,
+            memory,
             ..Default::default()
         },
         top_n: a.top_n,
         factory: a.index_factory.clone(),
+        batch: 256,
+    };
+    let partial = |methods: &[MethodReport], failed: &[FailedMethod], notes: &[String]| -> RunReport {
+        RunReport {
+            tool: format!("vpr {} eval", env!("CARGO_PKG_VERSION")),
+            dataset: sds.name.clone(),
+            dataset_path: a.dataset.as_ref().unwrap_or(&root).display().to_string(),
+            format: format.clone(),
+            seed: a.seed,
+            unit: if geo { "m".into() } else { "frames".into() },
+            main_truth: methods.first().map_or("n/a".into(), |m| m.scores.main.describe()),
+            sweep_thresholds: sweep_ts.clone(),
+            input: input.clone(),
+            counting: report::COUNTING.iter().map(|s| s.to_string()).collect(),
+            precision_definition: report::PRECISION_DEFINITION.into(),
+            extraction: extraction.clone(),
+            methods: methods.to_vec(),
+            failed_methods: failed.to_vec(),
+            notes: notes.to_vec(),
+            figures: Vec::new(),
+        }
     };
     for &k in &kinds {
         for (label, spec) in &specs {
-            let spec = methods::for_backbone(spec, k.name());
-            let ex = &features[&(k.name(), methods::mode_of(&spec) == Mode::Sparse)];
-            let take = |i: usize| ex.results[i].as_ref().and_then(|r| r.as_ref().ok()).cloned().expect("usable item has features");
-            let db_f: Vec<LocalFeatures> = sub.db_map.iter().map(|&i| take(i)).collect();
-            let q_f: Vec<LocalFeatures> = sub.query_map.iter().map(|&q| take(n_db + q)).collect();
-            let bar = progress(db_f.len() + q_f.len(), &format!("{} {label}", k.name()));
-            let on = |s: Stage| match s {
-                Stage::Training(t) => bar.set_message(t.to_string()),
-                Stage::KMeans(i, n) => bar.set_message(format!("k-means {i}/{n}")),
-                Stage::Described(n) => {
-                    bar.set_message("describing");
-                    bar.inc(n as u64)
+            let spec = spec.for_backbone(k);
+            let ex = &features[&(k, spec.layer.mode())];
+            let dir = format!("methods/{}__{}", k.name(), report::slug(label));
+            let mdir = a.out.join(&dir);
+            let key = resume::method_key(&[
+                &spec.to_string(),
+                &ex.weights_sha256,
+                &serde_json::to_string(&ex.summary.top_k)?,
+                &a.max_side.to_string(),
+                &format!("{:?}", a.upscale_to),
+                &fingerprint,
+                &a.seed.to_string(),
+                &a.index_factory,
+                &a.top_n.to_string(),
+                &a.train_images.to_string(),
+                &a.codebook_samples.to_string(),
+                &a.kmeans_iters.to_string(),
+                env!("CARGO_PKG_VERSION"),
+            ]);
+            // A finished method with the same inputs: reload its ranking, score it again.
+            if !a.rerun {
+                if let Some(rec) = resume::load(&mdir, &key) {
+                    match resume::load_ranking(&mdir, sds.queries.len(), sds.db.len()) {
+                        Ok(ranking) => {
+                            let scores = report::score(sds, &truth_lists, &ranking, &score_cfg)?;
+                            eprintln!("{} {label}: finished in an earlier run ({}), reloaded", k.name(), mdir.display());
+                            print_row(k, label, &scores.main, rec.descriptor_dim, rec.train_seconds + rec.describe_seconds + rec.search_seconds);
+                            methods_out.push(MethodReport {
+                                backbone: rec.backbone,
+                                pipeline: rec.pipeline,
+                                label: rec.label,
+                                dir: rec.dir,
+                                descriptor_dim: rec.descriptor_dim,
+                                train_seconds: rec.train_seconds,
+                                describe_seconds: rec.describe_seconds,
+                                search_seconds: rec.search_seconds,
+                                notes: rec.notes,
+                                scores,
+                            });
+                            rankings.push(ranking);
+                            continue;
+                        }
+                        Err(e) => eprintln!("{} {label}: earlier results unreadable ({e:#}); running again", k.name()),
+                    }
                 }
+            }
+            let db_src = CacheSource { ex, images: db_images.clone(), paths: &image_paths };
+            let q_src = CacheSource { ex, images: q_images.clone(), paths: &image_paths };
+            let bar = progress(0, &format!("{} {label}", k.name()));
+            let on = |s: Stage| match s {
+                Stage::Training(TrainEvent::Stage { name, items }) => {
+                    bar.set_length(items);
+                    bar.set_message(name.to_string());
+                }
+                Stage::Training(TrainEvent::Advance(n)) => bar.inc(n as u64),
+                Stage::Describing { set, total } => {
+                    bar.set_length(total);
+                    bar.set_message(format!("describing the {set}"));
+                }
+                Stage::Described(n) => bar.inc(n as u64),
                 Stage::Searching => bar.set_message("searching"),
             };
-            let out = methods::run(&spec, &db_f, &q_f, &ex.weights_sha256, &run_cfg, &on);
+            let queries: Option<&dyn FeatureSource> = if sds.leave_one_out { None } else { Some(&q_src) };
+            let out = methods::run(&spec, &db_src, queries, &ex.weights_sha256, &run_cfg, truth_lists.excluded.as_deref(), &on);
             bar.finish_and_clear();
             let out = match out {
                 Ok(o) => o,
                 Err(e) => {
                     eprintln!("{} {label}: failed: {e:#}", k.name());
                     failed.push(FailedMethod { backbone: k.name().into(), pipeline: spec.to_string(), error: format!("{e:#}") });
+                    report::write_json(&a.out, &partial(&methods_out, &failed, &notes))?;
                     continue;
                 }
             };
-            let scores = report::score(sds, &out.ranking, &score_cfg)?;
-            let t = &out.model.header.training;
+            let scores = report::score(sds, &truth_lists, &out.ranking, &score_cfg)?;
+            let t = &out.model.training;
             let mut mnotes = Vec::new();
             if t.reduction_dim_used < t.reduction_dim_requested {
                 mnotes.push(format!("PCA to {} requested, {} training vectors allow {}", t.reduction_dim_requested, t.reduction_samples, t.reduction_dim_used));
             }
-            let dir = format!("methods/{}__{}", k.name(), report::slug(label));
-            files::write_method(&a.out.join(&dir), sds, &out.ranking, &scores.positives, &out.db, &out.queries)?;
-            let e = &scores.main;
-            eprintln!(
-                "{:<13} {:<24} R@1 {:5.1}  R@5 {:5.1}  R@10 {:5.1}  R@20 {:5.1}  ({}-D, {:.1} s)",
-                k.name(),
-                label,
-                100.0 * e.recall_at(1),
-                100.0 * e.recall_at(5),
-                100.0 * e.recall_at(10),
-                100.0 * e.recall_at(20),
-                out.model.header.output_dim,
-                out.train_seconds + out.describe_seconds + out.search_seconds
-            );
+            if t.images_used < t.images_listed {
+                mnotes.push(format!("trained on a seeded sample of {} of the {} database images", t.images_used, t.images_listed));
+            }
+            files::write_method(&mdir, sds, &out.ranking, &scores.positives, &out.db, out.queries.as_ref())?;
+            let rec = MethodRecord {
+                key,
+                backbone: k.name().into(),
+                pipeline: spec.to_string(),
+                label: label.clone(),
+                dir: dir.clone(),
+                descriptor_dim: out.model.output_dim,
+                train_seconds: out.train_seconds,
+                describe_seconds: out.describe_seconds,
+                search_seconds: out.search_seconds,
+                notes: mnotes.clone(),
+            };
+            resume::save(&mdir, &rec)?;
+            print_row(k, label, &scores.main, out.model.output_dim, out.train_seconds + out.describe_seconds + out.search_seconds);
             methods_out.push(MethodReport {
                 backbone: k.name().into(),
                 pipeline: spec.to_string(),
                 label: label.clone(),
                 dir,
-                descriptor_dim: out.model.header.output_dim,
+                descriptor_dim: out.model.output_dim,
                 train_seconds: out.train_seconds,
                 describe_seconds: out.describe_seconds,
                 search_seconds: out.search_seconds,
@@ -525,27 +683,15 @@ pub fn run(home: &Path, a: EvalArgs) -> Result<()> {
                 scores,
             });
             rankings.push(out.ranking);
+            // What finished so far is on disk before the next pipeline starts.
+            report::write_json(&a.out, &partial(&methods_out, &failed, &notes))?;
+            if let Some(peak) = vpr_core::memory::peak_resident_bytes() {
+                eprintln!("  peak resident memory so far: {}", human_bytes(peak));
+            }
         }
     }
 
-    let mut rep = RunReport {
-        tool: format!("vpr {} eval", env!("CARGO_PKG_VERSION")),
-        dataset: sds.name.clone(),
-        dataset_path: a.dataset.as_ref().unwrap_or(&root).display().to_string(),
-        format,
-        seed: a.seed,
-        unit: if geo { "m".into() } else { "frames".into() },
-        main_truth: methods_out.first().map_or("n/a".into(), |m| m.scores.main.describe()),
-        sweep_thresholds: sweep_ts,
-        input,
-        counting: report::COUNTING.iter().map(|s| s.to_string()).collect(),
-        precision_definition: report::PRECISION_DEFINITION.into(),
-        extraction,
-        methods: methods_out,
-        failed_methods: failed,
-        notes,
-        figures: Vec::new(),
-    };
+    let mut rep = partial(&methods_out, &failed, &notes);
     // Figures: the same grid queries for every method.
     let mut figs = Vec::new();
     if let Some(m) = rep.methods.first() {
@@ -584,16 +730,25 @@ pub fn run(home: &Path, a: EvalArgs) -> Result<()> {
     Ok(())
 }
 
+fn print_row(k: BackboneKind, label: &str, e: &report::Entry, dim: usize, seconds: f64) {
+    eprintln!(
+        "{:<13} {:<24} R@1 {:5.1}  R@5 {:5.1}  R@10 {:5.1}  R@20 {:5.1}  ({}-D, {:.1} s)",
+        k.name(),
+        label,
+        100.0 * e.recall_at(1),
+        100.0 * e.recall_at(5),
+        100.0 * e.recall_at(10),
+        100.0 * e.recall_at(20),
+        dim,
+        seconds
+    );
+}
+
 #[cfg(test)]
 mod tests {
     #[test]
     fn pipelines_split_outside_parentheses() {
         assert_eq!(super::split_pipelines("spvp(1,2,4;k=256), gem,vlad(k=16)"), vec!["spvp(1,2,4;k=256)", "gem", "vlad(k=16)"]);
         assert_eq!(super::label_of("effnet-lite0/s16/top1000/pca40 | vlad(k=16) | none"), "vlad(k=16) | none");
-        let v = super::parse_pipeline("vlad(k=16)").unwrap();
-        assert_eq!(v.to_string(), "effnet-lite0/s16/top1000/pca40 | vlad(k=16) | pca-w(2048)");
-        let s = super::parse_pipeline("spvp(1,2;k=32)").unwrap();
-        assert_eq!(s.to_string(), "effnet-lite0/s16/top1000/pca40 | spvp(1,2;k=32) | pca-w(2048)");
-        assert!(super::parse_pipeline("gem(k=3)").is_err());
     }
 }

@@ -6,9 +6,8 @@ use crate::inputs::{collect_images, progress, unique_stems};
 use anyhow::{bail, Result};
 use clap::{Args, ValueEnum};
 use std::path::{Path, PathBuf};
-use vpr_backbone::local::{ExtractConfig, LocalFeatures, Mode};
-use vpr_backbone::{Backbone, Head, Kind, SessionOptions};
-use vpr_data::npy;
+use vpr_backbone::{Backbone, BackboneKind, Head, SessionOptions};
+use vpr_core::{ExtractConfig, Layer, Mode};
 
 #[derive(Clone, Copy, ValueEnum)]
 pub enum ModeArg {
@@ -47,32 +46,20 @@ pub struct FeaturesArgs {
     pub threads: Option<usize>,
 }
 
-pub fn feature_npz(f: &LocalFeatures) -> Vec<(&'static str, Vec<u8>)> {
-    let (n, d) = f.desc.dim();
-    let desc: Vec<f32> = f.desc.iter().copied().collect();
-    let xy: Vec<f32> = f.xy.iter().copied().collect();
-    vec![
-        ("descriptors", npy::to_bytes(&[n, d], &desc)),
-        ("xy", npy::to_bytes(&[n, 2], &xy)),
-        ("scale", npy::to_bytes(&[n], &f.scale)),
-        ("score", npy::to_bytes(&[n], &f.score)),
-        ("image_size", npy::to_bytes(&[2], &[f.image_size.0 as i64, f.image_size.1 as i64])),
-    ]
-}
-
-pub fn config(kind: Kind, a: &FeaturesArgs) -> Result<ExtractConfig> {
-    let mode = match (a.mode, kind) {
-        (Some(ModeArg::Sparse), Kind::EffnetLite0 | Kind::EffnetLite2) => {
-            bail!("--mode sparse needs a keypoint detector: only xfeat has one")
+pub fn config(kind: BackboneKind, a: &FeaturesArgs) -> Result<ExtractConfig> {
+    let mode = match a.mode {
+        None => kind.default_layer().mode(),
+        Some(ModeArg::Dense) => Mode::Dense,
+        Some(ModeArg::Sparse) => {
+            kind.check_layer(Layer::Keypoints).map_err(|e| anyhow::anyhow!("--mode sparse needs a keypoint detector, and only xfeat has one ({e})"))?;
+            Mode::Sparse
         }
-        (Some(ModeArg::Sparse), _) | (None, Kind::Xfeat) => Mode::Sparse,
-        _ => Mode::Dense,
     };
-    Ok(ExtractConfig { top_k: a.top_k, max_side: a.max_side, mode, normalize: true })
+    Ok(ExtractConfig { top_k: a.top_k, max_side: a.max_side, mode, normalize: true, upscale_to: None })
 }
 
 pub fn run(home: &Path, a: FeaturesArgs) -> Result<()> {
-    let kind = Kind::parse(&a.backbone)?;
+    let kind: BackboneKind = a.backbone.parse().map_err(anyhow::Error::msg)?;
     let cfg = config(kind, &a)?;
     let paths = collect_images(&a.images)?;
     if paths.is_empty() {
@@ -92,7 +79,7 @@ pub fn run(home: &Path, a: FeaturesArgs) -> Result<()> {
         match r {
             Ok(f) => {
                 let file = a.out.join(format!("{}.npz", names[i]));
-                npy::write_npz(&file, &feature_npz(&f))?;
+                vpr_data::features::write(&file, &f)?;
                 rows.push(format!(
                     "{},{}.npz,{},{},{},{}",
                     paths[i].display(),

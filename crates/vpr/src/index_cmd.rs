@@ -5,8 +5,9 @@ use anyhow::{bail, Context, Result};
 use clap::{Args, Subcommand};
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
-use vpr_eval::Position;
-use vpr_locate::{add_images, BuildOptions, BuildProgress, DbImage};
+use vpr_core::Place;
+use vpr_dataset::Position;
+use vpr_locate::{add_images, BuildOptions, BuildProgress};
 
 #[derive(Subcommand)]
 pub enum IndexCmd {
@@ -16,6 +17,16 @@ pub enum IndexCmd {
     Add(AddArgs),
     /// What an index holds: model, structure, size, positions, files.
     Info(InfoArgs),
+    /// Merge every segment of an index into one (crash-safe; readers keep working). Builds merge
+    /// automatically as they commit, so this is only needed to reach a single file.
+    Compact(CompactArgs),
+}
+
+#[derive(Args)]
+pub struct CompactArgs {
+    /// Index directory.
+    #[arg(long)]
+    index: PathBuf,
 }
 
 /// Where the database images come from, and where they were taken.
@@ -106,6 +117,13 @@ pub fn run(home: &Path, cmd: IndexCmd) -> Result<()> {
             build(home, &a.index, None, &images, &opts)
         }
         IndexCmd::Info(a) => info(&a.index, a.json),
+        IndexCmd::Compact(a) => {
+            let t = std::time::Instant::now();
+            let mut w = vpr_index::IndexWriter::open(&a.index)?;
+            let before = w.compact()?;
+            eprintln!("{}: {before} segment(s) merged into {} in {:.1} s", a.index.display(), w.meta().segments.len(), t.elapsed().as_secs_f64());
+            Ok(())
+        }
     }
 }
 
@@ -114,7 +132,7 @@ fn options(r: &RunArgs, factory: String, retrain: bool) -> BuildOptions {
     BuildOptions { factory, commit_every: r.commit_every, batch: r.batch, threads, seed: r.seed, train: true, retrain }
 }
 
-fn build(home: &Path, dir: &Path, model: Option<&Path>, images: &[DbImage], opts: &BuildOptions) -> Result<()> {
+fn build(home: &Path, dir: &Path, model: Option<&Path>, images: &[Place], opts: &BuildOptions) -> Result<()> {
     if images.is_empty() {
         bail!("no database images given");
     }
@@ -122,7 +140,7 @@ fn build(home: &Path, dir: &Path, model: Option<&Path>, images: &[DbImage], opts
     let t = std::time::Instant::now();
     let report = add_images(home, dir, model, images, opts, |p| match p {
         BuildProgress::Start { total, todo } => {
-            bar.set_length(todo as u64);
+            bar.set_length(todo);
             if todo < total {
                 bar.suspend(|| eprintln!("resuming: {} of {total} images are already in {}", total - todo, dir.display()));
             }
@@ -152,16 +170,16 @@ fn build(home: &Path, dir: &Path, model: Option<&Path>, images: &[DbImage], opts
 }
 
 /// The database images of a source, with absolute paths (the index outlives the working directory).
-pub fn db_images(s: &Source) -> Result<Vec<DbImage>> {
+pub fn db_images(s: &Source) -> Result<Vec<Place>> {
     if let Some(ds_path) = &s.dataset {
-        let ds = vpr_eval::import(ds_path, None).with_context(|| format!("{}: cannot import dataset", ds_path.display()))?;
+        let ds = vpr_dataset::import(ds_path, None).with_context(|| format!("{}: cannot import dataset", ds_path.display()))?;
         let root = if ds_path.is_dir() { ds_path.clone() } else { ds_path.parent().unwrap_or(Path::new(".")).to_path_buf() };
         return ds
             .db
             .iter()
             .map(|it| {
                 let mut im = image_at(&root.join(&it.path), it.path.clone())?;
-                set_position(&mut im, it.position.as_ref(), it.yaw_deg.map(f64::from));
+                set_position(&mut im, it.position.as_ref(), it.heading_deg.map(f64::from));
                 Ok(im)
             })
             .collect();
@@ -197,8 +215,8 @@ pub fn db_images(s: &Source) -> Result<Vec<DbImage>> {
                 }
             }
             None => {
-                if let Ok(Some(it)) = vpr_eval::import::at_names::parse_name(&name) {
-                    set_position(&mut im, it.position.as_ref(), it.yaw_deg.map(f64::from));
+                if let Ok(Some(it)) = vpr_dataset::import::at_names::parse_name(&name) {
+                    set_position(&mut im, it.position.as_ref(), it.heading_deg.map(f64::from));
                 }
             }
         }
@@ -207,17 +225,17 @@ pub fn db_images(s: &Source) -> Result<Vec<DbImage>> {
     Ok(out)
 }
 
-fn image_at(path: &Path, id: String) -> Result<DbImage> {
+fn image_at(path: &Path, id: String) -> Result<Place> {
     // Absolute (the index outlives the working directory); a missing file keeps its given path
     // and gets its own error when read.
     let abs = match path.canonicalize() {
         Ok(p) => p,
         Err(_) => std::path::absolute(path).with_context(|| path.display().to_string())?,
     };
-    Ok(DbImage { id, path: abs, lat: None, lon: None, heading: None, frame: None })
+    Ok(Place::new(id, abs.to_string_lossy().into_owned()))
 }
 
-fn set_position(im: &mut DbImage, p: Option<&Position>, yaw: Option<f64>) {
+fn set_position(im: &mut Place, p: Option<&Position>, heading_deg: Option<f64>) {
     match p {
         Some(Position::Frame(f)) => im.frame = Some(*f),
         Some(p) => {
@@ -227,16 +245,16 @@ fn set_position(im: &mut DbImage, p: Option<&Position>, yaw: Option<f64>) {
         }
         None => {}
     }
-    im.heading = yaw;
+    im.heading_deg = heading_deg;
 }
 
 /// Positions by path (relative to the CSV's folder) and by file name.
 fn read_positions(csv: &Path) -> Result<HashMap<String, (Position, Option<f64>)>> {
-    let items = vpr_eval::import::position_csv::read_items(csv).with_context(|| csv.display().to_string())?;
+    let items = vpr_dataset::import::position_csv::read_items(csv).with_context(|| csv.display().to_string())?;
     let mut map = HashMap::new();
     for it in items {
         let Some(p) = it.position else { continue };
-        let yaw = it.yaw_deg.map(f64::from);
+        let yaw = it.heading_deg.map(f64::from);
         let name = it.path.rsplit('/').next().unwrap_or(&it.path).to_string();
         map.insert(name, (p, yaw));
         map.insert(it.path.clone(), (p, yaw));
@@ -251,7 +269,7 @@ fn info(dir: &Path, json: bool) -> Result<()> {
     let items = r.items();
     let geo = items.iter().filter(|i| i.lat.is_some()).count();
     let frames = items.iter().filter(|i| i.frame.is_some()).count();
-    let headings = items.iter().filter(|i| i.heading.is_some()).count();
+    let headings = items.iter().filter(|i| i.heading_deg.is_some()).count();
     let bytes: u64 = std::fs::read_dir(dir)?.filter_map(|e| e.ok()?.metadata().ok()).map(|m| m.len()).sum();
     let (mut lat0, mut lat1, mut lon0, mut lon1) = (f64::INFINITY, f64::NEG_INFINITY, f64::INFINITY, f64::NEG_INFINITY);
     for i in items {
@@ -270,9 +288,9 @@ fn info(dir: &Path, json: bool) -> Result<()> {
         "segments": m.segments.len(),
         "trained": m.trained.as_ref().map(|t| serde_json::json!({"covers": t.covers, "seed": t.seed, "file": t.file.file})),
         "model": {
-            "pipeline": model.header.pipeline,
+            "pipeline": model.header.pipeline.to_string(),
             "output_dim": model.header.output_dim,
-            "backbone": model.header.spec.backbone,
+            "backbone": model.spec().backbone.name(),
             "sha256": m.model.sha256,
             "seed": model.header.seed,
         },
@@ -292,13 +310,13 @@ fn info(dir: &Path, json: bool) -> Result<()> {
     if geo > 0 {
         println!("area       lat {lat0:.6}..{lat1:.6}, lon {lon0:.6}..{lon1:.6}");
     }
-    println!("model      {} -> {}-D ({}; sha256 {})", model.header.pipeline, model.header.output_dim, model.header.spec.backbone, m.model.sha256);
+    println!("model      {} -> {}-D ({}; sha256 {})", model.header.pipeline, model.header.output_dim, model.spec().backbone, m.model.sha256);
     let trained = match &m.trained {
         Some(t) => format!("trained on the first {} vectors (seed {})", t.covers, t.seed),
         None if vpr_locate::build::needs_training(&m.factory)? => "not trained yet (trained when opened)".into(),
         None => "exact scan, no training needed".into(),
     };
-    println!("structure  {} ({}, {} storage), {trained}", m.factory, m.metric, m.storage);
+    println!("structure  {} ({}, {:?} storage), {trained}", m.factory, m.metric, m.storage);
     println!("on disk    {:.1} MB", bytes as f64 / 1e6);
     Ok(())
 }

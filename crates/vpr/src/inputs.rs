@@ -81,17 +81,9 @@ pub fn unique_stems(paths: &[PathBuf]) -> Vec<String> {
         .collect()
 }
 
-/// A progress bar with rate and ETA.
-pub fn progress(len: usize, what: &str) -> indicatif::ProgressBar {
-    let bar = indicatif::ProgressBar::new(len as u64);
-    bar.set_style(
-        indicatif::ProgressStyle::with_template(&format!(
-            "{what} [{{bar:30}}] {{pos}}/{{len}} {{per_sec}} ETA {{eta}} {{msg}}"
-        ))
-        .unwrap()
-        .progress_chars("=> "),
-    );
-    bar
+/// Progress of a stage: a bar on a terminal, log lines elsewhere.
+pub fn progress(len: usize, what: &str) -> crate::progress::Progress {
+    crate::progress::Progress::new(len, what)
 }
 
 #[cfg(test)]

@@ -1,7 +1,5 @@
 //! `vpr`: visual place recognition from the command line.
 
-mod bench;
-mod bench_search;
 mod classify;
 mod demo;
 mod eval;
@@ -9,6 +7,7 @@ mod features;
 mod index_cmd;
 mod inputs;
 mod models;
+mod progress;
 mod query;
 mod serve;
 mod train;
@@ -39,7 +38,7 @@ enum Cmd {
     /// Benchmarks beside the reference implementation a user would pick instead.
     Bench {
         #[command(subcommand)]
-        cmd: bench::BenchCmd,
+        cmd: vpr_bench::BenchCmd,
     },
     /// Train a pipeline (local PCA, codebook, pooled PCA) on a folder of images: one model file.
     Train(train::TrainArgs),
@@ -66,7 +65,7 @@ fn main() {
     let home = cli.home.clone().unwrap_or_else(vpr_backbone::store::default_home);
     let r: Result<()> = match cli.cmd {
         Cmd::Models { cmd } => models::run(&home, cmd),
-        Cmd::Bench { cmd } => bench::run(&home, cmd),
+        Cmd::Bench { cmd } => vpr_bench::run(&home, cmd),
         Cmd::Train(a) => train::train(&home, a),
         Cmd::Describe(a) => train::describe(&home, a),
         Cmd::Demo(a) => demo::run(&home, a),

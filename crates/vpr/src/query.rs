@@ -62,12 +62,13 @@ pub fn run(home: &Path, a: QueryArgs) -> Result<()> {
             Ok(l) => {
                 print_one(&q, l);
                 for m in &l.matches {
-                    let dist = match (&l.estimate, m.lat, m.lon) {
+                    let p = &m.place;
+                    let dist = match (&l.estimate, p.lat, p.lon) {
                         (Some(e), Some(la), Some(lo)) => format!("{:.1}", vpr_geo::haversine(e.lat, e.lon, la, lo)),
                         _ => String::new(),
                     };
                     let opt = |v: Option<f64>| v.map(|x| format!("{x:.7}")).unwrap_or_default();
-                    csv.push_str(&format!("{},{},{},{},{:.6},{},{},{dist}\n", field(&q), m.rank, field(&m.id), field(&m.path), m.score, opt(m.lat), opt(m.lon)));
+                    csv.push_str(&format!("{},{},{},{},{:.6},{},{},{dist}\n", field(&q), m.rank, field(&p.id), field(&p.path), m.score, opt(p.lat), opt(p.lon)));
                 }
                 out.push(QueryResult { query: q, error: None, located: Some(l) });
             }
@@ -103,12 +104,12 @@ fn print_one(q: &str, l: &Located) {
         None => println!("  estimate   none (the matches carry no lat/lon)"),
     }
     for m in &l.matches {
-        let at = match (m.lat, m.lon, m.frame) {
+        let at = match (m.place.lat, m.place.lon, m.place.frame) {
             (Some(a), Some(o), _) => format!("{a:.6}, {o:.6}"),
             (_, _, Some(f)) => format!("frame {f}"),
             _ => String::new(),
         };
-        println!("  {:>3}. {:.4}  {}  {at}", m.rank, m.score, m.id);
+        println!("  {:>3}. {:.4}  {}  {at}", m.rank, m.score, m.place.id);
     }
     let t = &l.timings;
     println!(

@@ -9,7 +9,8 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::Duration;
 use vpr_locate::{Locator, LocatorOptions};
-use vpr_server::{DbItem, Estimate, Hit, LocateService, Outcome};
+use vpr_core::Place;
+use vpr_server::{LocateService, Outcome};
 
 #[derive(Args)]
 #[command(args_conflicts_with_subcommands = true, subcommand_negates_reqs = true)]
@@ -95,20 +96,8 @@ struct LocatorService {
 }
 
 impl LocateService for LocatorService {
-    fn items(&self) -> Vec<DbItem> {
-        self.locator
-            .items()
-            .iter()
-            .enumerate()
-            .map(|(i, m)| DbItem {
-                id: m.id.clone(),
-                path: self.locator.item_path(i).unwrap_or_else(|| PathBuf::from(&m.path)),
-                lat: m.lat,
-                lon: m.lon,
-                heading_deg: m.heading,
-                frame: m.frame,
-            })
-            .collect()
+    fn items(&self) -> Vec<Place> {
+        self.locator.items().to_vec()
     }
 
     fn locate(&self, image: &image::RgbImage, top: usize) -> Result<Outcome> {
@@ -116,18 +105,7 @@ impl LocateService for LocatorService {
         let t = r.timings;
         let timings_ms =
             BTreeMap::from([("features".to_string(), t.features_ms), ("pool".into(), t.pool_ms), ("search".into(), t.search_ms)]);
-        Ok(Outcome {
-            hits: r.matches.iter().map(|m| Hit { ordinal: m.ordinal, score: m.score }).collect(),
-            estimate: r.estimate.map(|e| Estimate {
-                lat: e.lat,
-                lon: e.lon,
-                radius_m: e.radius_m,
-                confidence: e.confidence,
-                heading_deg: e.heading_deg,
-                support: e.support,
-            }),
-            timings_ms,
-        })
+        Ok(Outcome { matches: r.matches, estimate: r.estimate, timings_ms })
     }
 
     fn info(&self) -> serde_json::Value {

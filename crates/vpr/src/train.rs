@@ -5,9 +5,12 @@ use crate::inputs::{collect_images, is_image_list, progress, read_image_list};
 use anyhow::{bail, Context, Result};
 use clap::Args;
 use std::path::{Path, PathBuf};
-use vpr_backbone::local::LocalFeatures;
-use vpr_backbone::{Backbone, Head, Kind, SessionOptions};
-use vpr_pool::model::{self, Model, TrainConfig, TrainingSummary};
+use vpr_backbone::{Backbone, BackboneKind, Head, SessionOptions};
+use vpr_core::{ExtractConfig, LocalFeatures};
+use vpr_core::memory::Budget;
+use vpr_data::feature_cache::{Entry, ExtractKey, FeatureCache};
+use vpr_pool::model::{Model, TrainingSummary};
+use vpr_pool::train::{FeatureSource, TrainConfig, TrainEvent};
 use vpr_pool::pipeline::PipelineSpec;
 
 #[derive(Args)]
@@ -25,9 +28,18 @@ pub struct TrainArgs {
     /// Seed of every random choice (sampling, k-means++, randomised PCA); recorded in the model.
     #[arg(long, default_value_t = 0)]
     seed: u64,
-    /// Use at most this many images (a seeded sample).
+    /// Train on at most this many images (a seeded sample, recorded in the model): only these
+    /// go through the network.
+    #[arg(long, alias = "max-images", default_value_t = vpr_pool::train::DEFAULT_MAX_IMAGES)]
+    train_images: usize,
+    /// Keep the training images' local features here (reused by the next run with the same
+    /// settings); default: a temporary folder, removed at the end.
     #[arg(long)]
-    max_images: Option<usize>,
+    cache: Option<PathBuf>,
+    /// Memory budget in GB (default: 90 % of what is available); a stage that would not fit
+    /// stops with an error naming a setting that fits.
+    #[arg(long)]
+    memory_gb: Option<f64>,
     /// Local features sampled for the codebook (the paper: 10M).
     #[arg(long, default_value_t = 10_000_000)]
     codebook_samples: usize,
@@ -70,27 +82,6 @@ fn list_images(p: &Path) -> Result<Vec<PathBuf>> {
     collect_images(&[p.to_path_buf()])
 }
 
-/// Seeded sample of `n` items (all of them, in order, when n >= len).
-fn sample<T: Clone>(items: &[T], n: usize, seed: u64) -> Vec<T> {
-    if n >= items.len() {
-        return items.to_vec();
-    }
-    // A seeded Fisher-Yates on indices (splitmix64), then back to input order.
-    let mut idx: Vec<usize> = (0..items.len()).collect();
-    let mut s = seed.wrapping_add(0x9e37_79b9_7f4a_7c15);
-    for i in (1..idx.len()).rev() {
-        s = s.wrapping_add(0x9e37_79b9_7f4a_7c15);
-        let mut z = s;
-        z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
-        z ^= z >> 31;
-        idx.swap(i, (z % (i as u64 + 1)) as usize);
-    }
-    let mut keep = idx[..n].to_vec();
-    keep.sort();
-    keep.into_iter().map(|i| items[i].clone()).collect()
-}
-
 fn options(threads: Option<usize>) -> SessionOptions {
     let mut o = SessionOptions::default();
     if let Some(t) = threads {
@@ -103,7 +94,7 @@ fn options(threads: Option<usize>) -> SessionOptions {
 pub fn extract_all(
     net: &mut Backbone,
     paths: &[PathBuf],
-    cfg: vpr_backbone::local::ExtractConfig,
+    cfg: ExtractConfig,
     batch: usize,
     what: &str,
 ) -> Result<Vec<(usize, LocalFeatures)>> {
@@ -121,52 +112,124 @@ pub fn extract_all(
     Ok(out)
 }
 
+/// Training images read back from the feature cache.
+struct Cached<'a> {
+    cache: &'a FeatureCache,
+    /// (image, cache key) of every image with features.
+    entries: Vec<(PathBuf, String)>,
+}
+
+impl FeatureSource for Cached<'_> {
+    fn len(&self) -> usize {
+        self.entries.len()
+    }
+    fn get(&self, i: usize) -> Result<LocalFeatures> {
+        let (p, k) = &self.entries[i];
+        match self.cache.load(k) {
+            Some(Entry::Features(f)) => Ok(f),
+            _ => bail!("{}: its local features left the cache during training", p.display()),
+        }
+    }
+}
+
 pub fn train(home: &Path, a: TrainArgs) -> Result<()> {
     let spec: PipelineSpec = a.pipeline.parse()?;
-    let kind = Kind::parse(&spec.backbone)?;
+    let kind = spec.backbone;
     let listed = list_images(&a.images)?;
     if listed.is_empty() {
         bail!("{}: no images", a.images.display());
     }
-    let paths = sample(&listed, a.max_images.unwrap_or(usize::MAX), a.seed);
+    // Only the sampled images are described: a city's database need not go through the network
+    // to train its pipeline.
+    let ids = vpr_pool::train::sample_indices(listed.len(), a.train_images.max(1), a.seed);
+    let paths: Vec<PathBuf> = ids.iter().map(|&i| listed[i].clone()).collect();
     eprintln!("training {spec}\n  on {} of {} images, seed {}", paths.len(), listed.len(), a.seed);
-    let mut net = Backbone::load(home, kind, Head::LocalFeatures, options(a.threads))?;
-    let feats: Vec<LocalFeatures> =
-        extract_all(&mut net, &paths, model::extract_config(&spec, a.max_side), a.batch, "local features")?.into_iter().map(|(_, f)| f).collect();
+    let weights_sha256 = vpr_backbone::store::weights_sha256(home, kind.name())?;
+    let ecfg = spec.extract_config(a.max_side);
+    let tmp;
+    let cache_root = match &a.cache {
+        Some(c) => c.clone(),
+        None => {
+            tmp = tempfile::Builder::new().prefix("vpr-train-").tempdir_in(a.out.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new(".")))?;
+            tmp.path().to_path_buf()
+        }
+    };
+    let key = ExtractKey {
+        backbone: kind.name().into(),
+        weights_sha256: weights_sha256.clone(),
+        mode: ecfg.mode.name().into(),
+        max_side: a.max_side,
+        upscale_to: None,
+        top_k: (ecfg.top_k != usize::MAX).then_some(ecfg.top_k),
+    };
+    let cache = FeatureCache::new(&cache_root, &key);
+    // Extract what the cache lacks, streaming each image's features to disk.
+    let keys: Vec<std::io::Result<String>> = paths.iter().map(|p| cache.key(p)).collect();
+    let todo: Vec<usize> = (0..paths.len()).filter(|&i| keys[i].as_ref().is_ok_and(|k| !cache.contains(k))).collect();
+    if !todo.is_empty() {
+        let mut net = Backbone::load(home, kind, Head::LocalFeatures, options(a.threads))?;
+        let todo_paths: Vec<PathBuf> = todo.iter().map(|&i| paths[i].clone()).collect();
+        let bar = progress(todo.len(), "local features");
+        vpr_backbone::pipeline::extract_images(&mut net, &todo_paths, ecfg, a.batch, Default::default(), |j, r| {
+            let k = keys[todo[j]].as_ref().expect("checked above");
+            match r {
+                Ok(f) => cache.store(k, &f).with_context(|| format!("writing the feature cache in {}", cache_root.display()))?,
+                Err(e) => {
+                    let _ = cache.store_failure(k, &e);
+                }
+            }
+            bar.inc(1);
+            Ok(())
+        })?;
+        bar.finish_and_clear();
+    }
+    let mut entries = Vec::new();
+    for (p, k) in paths.iter().zip(keys) {
+        match k {
+            Err(e) => eprintln!("skipped {}: {e}", p.display()),
+            Ok(k) => match cache.load_failure(&k) {
+                Some(Entry::Failed(m)) => eprintln!("skipped: {m}"),
+                _ => entries.push((p.clone(), k)),
+            },
+        }
+    }
     let summary = TrainingSummary {
         images_listed: listed.len(),
-        images_used: feats.len(),
-        images_skipped: paths.len() - feats.len(),
+        images_skipped: paths.len() - entries.len(),
         ..Default::default()
     };
-    let cfg = TrainConfig { seed: a.seed, max_side: a.max_side, max_codebook_features: a.codebook_samples, kmeans_iters: a.kmeans_iters, ..Default::default() };
-    let bar = indicatif::ProgressBar::new(cfg.kmeans_iters as u64);
-    bar.set_style(indicatif::ProgressStyle::with_template("k-means [{bar:30}] {pos}/{len} {per_sec} ETA {eta} {msg}").unwrap());
-    let m = model::train(
-        &spec,
-        &feats,
-        &net.weights_sha256,
-        &cfg,
-        summary,
-        |stage| bar.suspend(|| eprintln!("  {stage}")),
-        |it| {
-            bar.set_position(it.iteration as u64 + 1);
-            bar.set_message(format!("inertia {:.4}", it.inertia));
-        },
-    )?;
+    let cfg = TrainConfig {
+        seed: a.seed,
+        max_side: a.max_side,
+        max_images: a.train_images,
+        max_codebook_features: a.codebook_samples,
+        kmeans_iters: a.kmeans_iters,
+        memory: Budget::new(a.memory_gb.map(|g| (g * 1e9) as u64)),
+        ..Default::default()
+    };
+    let source = Cached { cache: &cache, entries };
+    let bar = progress(0, "training");
+    let m = vpr_pool::train::train(&spec, &source, &weights_sha256, &cfg, summary, &|e| match e {
+        TrainEvent::Stage { name, items } => {
+            bar.set_length(items);
+            bar.set_message(name.to_string());
+        }
+        TrainEvent::Advance(n) => bar.inc(n as u64),
+    })?;
     bar.finish_and_clear();
     m.save(&a.out)?;
     let size = std::fs::metadata(&a.out)?.len();
     let t = &m.header.training;
     eprintln!(
-        "model {} ({:.1} MB): {} -> {}-D descriptors; {} images, {} local features, trained in {:.1} s",
+        "model {} ({:.1} MB): {} -> {}-D descriptors; {} images, {} local features, trained in {:.1} s{}",
         a.out.display(),
         size as f64 / 1e6,
         m.header.pipeline,
         m.header.output_dim,
         t.images_used,
         t.local_features,
-        t.seconds
+        t.seconds,
+        vpr_core::memory::peak_resident_bytes().map_or(String::new(), |b| format!(", peak memory {}", vpr_core::memory::human_bytes(b)))
     );
     if t.reduction_dim_used < t.reduction_dim_requested {
         eprintln!(
@@ -174,20 +237,23 @@ pub fn train(home: &Path, a: TrainArgs) -> Result<()> {
             t.reduction_dim_requested, t.reduction_samples, t.reduction_dim_used
         );
     }
+    if t.images_used == 0 {
+        bail!("no training image could be read");
+    }
     Ok(())
 }
 
 pub fn describe(home: &Path, a: DescribeArgs) -> Result<()> {
     let m = Model::load(&a.model)?;
-    let spec = &m.header.spec;
+    let kind = m.spec().backbone;
     if let Some(b) = &a.backbone {
-        if Kind::parse(b)?.name() != spec.backbone {
-            bail!("{}: the model was trained on {} features, not {b}", a.model.display(), spec.backbone);
+        let asked: BackboneKind = b.parse().map_err(anyhow::Error::msg)?;
+        if asked != kind {
+            bail!("{}: the model was trained on {kind} features, not {asked}", a.model.display());
         }
     }
-    let kind = Kind::parse(&spec.backbone)?;
     let mut net = Backbone::load(home, kind, Head::LocalFeatures, options(a.threads))?;
-    m.check_backbone(kind.name(), &net.weights_sha256).with_context(|| a.model.display().to_string())?;
+    m.check_backbone(kind, &net.weights_sha256).with_context(|| a.model.display().to_string())?;
     let paths = collect_images(&a.images)?;
     let feats = extract_all(&mut net, &paths, m.extract_config(), a.batch, "describe")?;
     let d = m.header.output_dim;
@@ -206,18 +272,4 @@ pub fn describe(home: &Path, a: DescribeArgs) -> Result<()> {
         bail!("no image could be described");
     }
     Ok(())
-}
-
-#[cfg(test)]
-mod tests {
-    #[test]
-    fn seeded_sample() {
-        let v: Vec<u32> = (0..100).collect();
-        let a = super::sample(&v, 10, 1);
-        assert_eq!(a.len(), 10);
-        assert_eq!(a, super::sample(&v, 10, 1));
-        assert_ne!(a, super::sample(&v, 10, 2));
-        assert!(a.windows(2).all(|w| w[0] < w[1]));
-        assert_eq!(super::sample(&v, 200, 1), v);
-    }
 }

@@ -1,20 +1,11 @@
 //! The `vpr` binary on real images and real weights (after `vpr models fetch`), including the bad
 //! inputs a user will eventually feed it.
 
-use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
+mod common;
 
-fn shared(rel: &str) -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data").join(rel)
-}
+use common::{run as vpr, shared, text};
 
-fn vpr(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_vpr")).args(args).output().expect("run vpr")
-}
-
-fn text(o: &Output) -> String {
-    format!("{}{}", String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr))
-}
+use std::path::Path;
 
 /// The first class printed for `image` by `backbone`.
 fn top1(image: &Path, backbone: &str) -> String {
@@ -135,10 +126,10 @@ fn train_and_describe_real_images() {
     let o = vpr(&["describe", "--model", cut.to_str().unwrap(), q.to_str().unwrap(), "--out", out.to_str().unwrap()]);
     assert!(!o.status.success() && text(&o).contains("cut.vprm") && text(&o).contains("checksum"), "{}", text(&o));
     let mut v2 = bytes.clone();
-    v2[8] = 2;
-    let other = d.path().join("v2.vprm");
+    v2[8] = 7;
+    let other = d.path().join("v7.vprm");
     std::fs::write(&other, &v2).unwrap();
     let o = vpr(&["describe", "--model", other.to_str().unwrap(), q.to_str().unwrap(), "--out", out.to_str().unwrap()]);
-    assert!(!o.status.success() && text(&o).contains("format version 2"), "{}", text(&o));
+    assert!(!o.status.success() && text(&o).contains("format version 7"), "{}", text(&o));
     assert!(!text(&o).contains("panicked"));
 }

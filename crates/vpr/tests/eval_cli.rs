@@ -2,20 +2,11 @@
 //! manifest with every kind of bad input: a missing database file, a database image without a
 //! position, a corrupt query, a query without a position and a query with no positive at any D.
 
-use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
+mod common;
 
-fn shared(rel: &str) -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data").join(rel)
-}
+use common::{run as vpr, shared, text};
 
-fn vpr(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_vpr")).args(args).output().expect("run vpr")
-}
-
-fn text(o: &Output) -> String {
-    format!("{}{}", String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr))
-}
+use std::path::Path;
 
 /// Place i of the walk: 0.0003 degrees of latitude (about 33 m) apart.
 fn at(i: f64) -> serde_json::Value {
@@ -145,4 +136,73 @@ fn eval_refuses_bad_arguments_with_clear_errors() {
     assert!(!o.status.success());
     assert!(text(&o).contains("nonsense"), "{}", text(&o));
     assert!(!text(&o).contains("panicked"));
+}
+
+/// A single-capture set (only `database.csv`: path, lat, lon, heading, panorama, same_as) is
+/// evaluated leave-one-out, and a pipeline that finished before a later one failed is kept: its
+/// folder and report entry are on disk, and a rerun reloads it instead of training again.
+#[test]
+fn leave_one_out_and_finished_pipelines_survive_a_later_failure() {
+    let d = tempfile::tempdir().unwrap();
+    let ds = d.path().join("loo");
+    std::fs::create_dir_all(&ds).unwrap();
+    // Gardens Point: ref/i and query/i show place i (two walks); places are 33 m apart. Each
+    // image is its own panorama, except that query/3 is declared the same capture as ref/3.
+    let mut csv = String::from("path,lat,lon,heading,panorama,same_as\n");
+    for i in 0..10 {
+        let lat = -27.4770 + 0.0003 * i as f64;
+        let r = shared(&format!("gardens-point-mini/ref/{i}.jpg"));
+        let q = shared(&format!("gardens-point-mini/query/{i}.jpg"));
+        csv.push_str(&format!("{},{lat},153.028,0,r{i},\n", r.display()));
+        csv.push_str(&format!("{},{lat},153.028,0,q{i},{}\n", q.display(), if i == 3 { "r3" } else { "" }));
+    }
+    std::fs::write(ds.join("database.csv"), csv).unwrap();
+    let out = d.path().join("report");
+    let run = || {
+        vpr(&[
+            "eval", "--dataset", ds.to_str().unwrap(), "--out", out.to_str().unwrap(), "--pipelines", "gem,vlad(k=100000)",
+            "--thresholds", "10,25", "--kmeans-iters", "3", "--grid-queries", "2",
+        ])
+    };
+    let o = run();
+    let log = text(&o);
+    assert!(o.status.success(), "the finished method makes the run a success: {log}");
+    assert!(log.contains("leave-one-out"), "{log}");
+    assert!(log.contains("vlad(k=100000): failed") && log.contains("too few for a 100000-word codebook"), "{log}");
+    let r: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("report.json")).unwrap()).unwrap();
+    assert_eq!(r["methods"].as_array().unwrap().len(), 1);
+    assert_eq!(r["failed_methods"].as_array().unwrap().len(), 1);
+    let m = &r["methods"][0];
+    let main = &m["scores"]["main"];
+    // 20 queries; 19 have their other-walk twin within 25 m; q3's twin r3 is the same capture
+    // (excluded) and so is r3's twin: both have no positive.
+    assert_eq!((main["evaluated"].as_u64(), main["without_positives"].as_u64()), (Some(18), Some(2)), "{main}");
+    let dir = out.join(m["dir"].as_str().unwrap());
+    assert!(dir.join("method.json").exists());
+    let db: Vec<String> = std::fs::read_to_string(out.join("db.txt")).unwrap().lines().map(str::to_string).collect();
+    assert_eq!(db.len(), 20);
+    let (shape, ids) = vpr_data::npy::read::<i64>(&dir.join("ranking.npy")).unwrap();
+    assert_eq!(shape[0], 20);
+    let n = shape[1];
+    assert_eq!(n, 19, "20 images minus itself (and, for q3 and r3, minus the same_as twin)");
+    for q in 0..20 {
+        let row = &ids[q * n..(q + 1) * n];
+        assert!(!row.contains(&(q as i64)), "query {q} was matched with itself");
+        let twin_same = |a: usize, b: usize| db[a].contains("query/3.jpg") && db[b].contains("ref/3.jpg") || db[b].contains("query/3.jpg") && db[a].contains("ref/3.jpg");
+        for &j in row.iter().filter(|&&j| j >= 0) {
+            assert!(!twin_same(q, j as usize), "query {q} matched with its same_as panorama {j}");
+        }
+    }
+    assert!(!dir.join("query_descriptors.npy").exists(), "leave-one-out queries are the database rows");
+
+    // The rerun keeps the finished pipeline and tries the failed one again.
+    let before = std::fs::read(dir.join("ranking.npy")).unwrap();
+    let o = run();
+    let log = text(&o);
+    assert!(o.status.success(), "{log}");
+    assert!(log.contains("gem: finished in an earlier run") && log.contains("reloaded"), "{log}");
+    assert!(log.contains("vlad(k=100000): failed"), "{log}");
+    assert_eq!(std::fs::read(dir.join("ranking.npy")).unwrap(), before);
+    let r2: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("report.json")).unwrap()).unwrap();
+    assert_eq!(r2["methods"][0]["scores"]["main"], r["methods"][0]["scores"]["main"]);
 }

@@ -1,26 +1,14 @@
 //! `vpr index` and `vpr query` on real images and real weights: build, query, info, resume after
 //! SIGKILL at random points, and corrupted index files.
 
+mod common;
+
+use common::{run as vpr, s, shared, text};
+
 use std::collections::HashSet;
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
+use std::process::Command;
 use std::time::{Duration, Instant};
-
-fn shared(rel: &str) -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data").join(rel)
-}
-
-fn vpr(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_vpr")).args(args).output().expect("run vpr")
-}
-
-fn text(o: &Output) -> String {
-    format!("{}{}", String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr))
-}
-
-fn s(p: &Path) -> &str {
-    p.to_str().unwrap()
-}
 
 fn train(images: &Path, pipeline: &str, out: &Path) {
     let o = vpr(&["train", "--images", s(images), "--pipeline", pipeline, "--kmeans-iters", "8", "--out", s(out)]);
@@ -181,6 +169,7 @@ fn build_killed_at_random_points_resumes_with_every_image_once() {
     }
     let files: Vec<String> = std::fs::read_dir(&index).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).collect();
     let segs = r.meta().segments.len();
-    assert_eq!(files.iter().filter(|f| f.starts_with("seg-")).count(), 3 * segs, "leftover files after {kills} kills: {files:?}");
+    assert!(segs <= vpr_index::store::MAX_SEGMENTS, "{segs} segments: 120 commits must have been merged");
+    assert_eq!(files.iter().filter(|f| f.starts_with("seg-")).count(), 2 * segs, "leftover files after {kills} kills: {files:?}");
     eprintln!("{kills} SIGKILLs ({mid_build_kills} mid-build, seed {seed}), {segs} segments, every image once");
 }

@@ -3,10 +3,10 @@
 //! content types, bad parameters, unknown ids, path traversal, slow uploads, overload, timeouts.
 //! After each batch of bad requests the server must still be alive and answering.
 
-#[path = "serve_common.rs"]
 mod common;
 
-use common::{shared, Server, TOKYO_DB_ID, TOKYO_LAT, TOKYO_LON};
+use common::server::{Server, TOKYO_DB_ID, TOKYO_LAT, TOKYO_LON};
+use common::shared;
 use std::io::{Read, Write};
 use std::net::{SocketAddr, TcpStream};
 use std::time::{Duration, Instant};
@@ -114,7 +114,7 @@ fn locate_returns_the_place_and_its_evidence() {
     assert_eq!(image::load_from_memory(&th2.body).unwrap().width(), 64);
 
     // Multipart (a form upload) with top as a field: the same ranking.
-    let small = common::tokyo_query_jpeg(1024);
+    let small = common::server::tokyo_query_jpeg(1024);
     let (body, ct) = multipart("image", "q.jpg", "image/jpeg", &small, &[("top", "3")]);
     let m = post(addr, "/v1/locate", &ct, body);
     assert_eq!(m.status, 200, "{}", m.text());

@@ -6,10 +6,10 @@
 //!
 //! Skips (with a message) only when no Chromium is installed; `VPR_CHROMIUM` names another binary.
 
-#[path = "serve_common.rs"]
 mod common;
 
-use common::{shared, Server, TOKYO_DB_ID};
+use common::server::{Server, TOKYO_DB_ID};
+use common::shared;
 use serde_json::{json, Value};
 use std::io::{BufRead, BufReader};
 use std::net::TcpStream;

@@ -3,10 +3,9 @@
 //! by itself; it must report 0 errors. `VPR_LOAD_SECONDS` and `VPR_LOAD_CLIENTS` change the run.
 //! Its report (requests/s, p50/p90/p99) is printed and written to target/tmp/serve-load.json.
 
-#[path = "serve_common.rs"]
 mod common;
 
-use common::Server;
+use common::server::Server;
 use std::time::{Duration, Instant};
 
 fn env_or(name: &str, default: f64) -> f64 {
@@ -23,7 +22,7 @@ fn thirty_two_clients_for_a_minute_without_errors() {
     let mut srv = Server::start(&["--workers", "2", "--threads", "1", "--queue", &queue, "--timeout-s", "300"]);
     let tmp = std::path::PathBuf::from(env!("CARGO_TARGET_TMPDIR"));
     let photo = tmp.join("serve-load-query.jpg");
-    std::fs::write(&photo, common::tokyo_query_jpeg(1024)).unwrap();
+    std::fs::write(&photo, common::server::tokyo_query_jpeg(1024)).unwrap();
     let report = tmp.join("serve-load.json");
 
     let t = Instant::now();

@@ -4,10 +4,10 @@
 use std::path::Path;
 
 use super::{MethodReport, RunReport};
-use crate::dataset::Dataset;
-use crate::plot::chart::{nice_ticks, style, LineChart, Series};
-use crate::plot::grid::{self, Row};
-use crate::plot::outcome_map::{self, Place};
+use vpr_dataset::Dataset;
+use vpr_plot::chart::{nice_ticks, style, LineChart, Series};
+use super::grid::{self, Row};
+use super::outcome_map::{self, Spot};
 
 /// Recall@N, Precision@N and recall-vs-D charts for one backbone; returns the file stems written
 /// (relative to `dir`).
@@ -86,25 +86,25 @@ pub fn backbone_charts(dir: &Path, r: &RunReport, backbone: &str) -> std::io::Re
 }
 
 /// Where each item is drawn: local metres for geographic positions, frame numbers otherwise.
-fn places(ds: &Dataset) -> (Vec<Option<Place>>, Vec<Option<Place>>) {
+fn places(ds: &Dataset) -> (Vec<Option<Spot>>, Vec<Option<Spot>>) {
     let ll: Vec<Option<(f64, f64)>> =
         ds.queries.iter().chain(&ds.db).map(|i| i.position.and_then(|p| p.to_latlon().ok())).collect();
     let known: Vec<(f64, f64)> = ll.iter().flatten().copied().collect();
-    let place = |i: usize, it: &crate::dataset::Item| -> Option<Place> {
+    let place = |i: usize, it: &vpr_dataset::Item| -> Option<Spot> {
         match it.position? {
-            vpr_geo::Position::Frame(f) => Some(Place::Frame(f)),
+            vpr_geo::Position::Frame(f) => Some(Spot::Frame(f)),
             _ => {
                 let (lat, lon) = ll[i]?;
                 let n = known.len() as f64;
                 let (lat0, lon0) = known.iter().fold((0.0, 0.0), |a, p| (a.0 + p.0 / n, a.1 + p.1 / n));
                 // Equirectangular around the mean: fine over a city.
-                Some(Place::Metres((lon - lon0) * lat0.to_radians().cos() * 111_320.0, (lat - lat0) * 110_574.0))
+                Some(Spot::Metres((lon - lon0) * lat0.to_radians().cos() * 111_320.0, (lat - lat0) * 110_574.0))
             }
         }
     };
     // Without any query position, the query's index stands in for its frame number.
     let none = ds.queries.iter().all(|q| q.position.is_none());
-    let q = ds.queries.iter().enumerate().map(|(i, it)| if none { Some(Place::Frame(i as i64)) } else { place(i, it) }).collect();
+    let q = ds.queries.iter().enumerate().map(|(i, it)| if none { Some(Spot::Frame(i as i64)) } else { place(i, it) }).collect();
     let d = ds.db.iter().enumerate().map(|(i, it)| place(ds.queries.len() + i, it)).collect();
     (q, d)
 }
@@ -123,10 +123,10 @@ pub fn method_figures(
     let mut out = Vec::new();
     let name = format!("{}__{}", m.backbone, super::slug(&m.label));
     let (qp, dp) = places(ds);
-    let queries: Vec<(Place, usize)> =
+    let queries: Vec<(Spot, usize)> =
         qp.iter().zip(&m.scores.classes).filter_map(|(p, &c)| Some(((*p)?, c))).collect();
     if !queries.is_empty() {
-        let db: Vec<Place> = dp.into_iter().flatten().collect();
+        let db: Vec<Spot> = dp.into_iter().flatten().collect();
         let title = format!("{}: queries by outcome, {} {}", r.dataset, m.backbone, m.label);
         let stem = format!("figures/map_{name}");
         outcome_map::render(&title, &queries, &db).save(&dir.join(&stem))?;

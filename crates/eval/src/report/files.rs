@@ -1,18 +1,18 @@
 //! Per-method files for use outside vpr: predictions.csv (query, rank, db image, score,
 //! distance, correct), ranking.npy (int64, queries x N, rows of db.txt; -1 pads short lists),
 //! scores.npy (float32 inner products), and the descriptors (float32, rows of db.txt /
-//! queries.txt). All readable with `numpy.load`.
+//! queries.txt; leave-one-out queries are the database rows). All readable with `numpy.load`.
 
 use std::fmt::Write;
 use std::path::Path;
 
 use ndarray::Array2;
 
-use crate::dataset::Dataset;
+use vpr_dataset::Dataset;
 
 /// The image lists every method's arrays are indexed by.
 pub fn write_lists(dir: &Path, ds: &Dataset) -> std::io::Result<()> {
-    let list = |items: &[crate::dataset::Item]| items.iter().map(|i| i.path.clone()).collect::<Vec<_>>().join("\n") + "\n";
+    let list = |items: &[vpr_dataset::Item]| items.iter().map(|i| i.path.clone()).collect::<Vec<_>>().join("\n") + "\n";
     vpr_data::write_atomic(&dir.join("db.txt"), list(&ds.db).as_bytes())?;
     vpr_data::write_atomic(&dir.join("queries.txt"), list(&ds.queries).as_bytes())
 }
@@ -24,7 +24,7 @@ pub fn write_method(
     ranking: &[Vec<(usize, f32)>],
     positives: &[Vec<usize>],
     db_desc: &Array2<f32>,
-    q_desc: &Array2<f32>,
+    q_desc: Option<&Array2<f32>>,
 ) -> std::io::Result<()> {
     std::fs::create_dir_all(dir)?;
     let mut csv = String::from("query,rank,db_image,score,distance,correct\n");
@@ -57,7 +57,14 @@ pub fn write_method(
     }
     vpr_data::npy::write(&dir.join("ranking.npy"), &[ranking.len(), n], &ids)?;
     vpr_data::npy::write(&dir.join("scores.npy"), &[ranking.len(), n], &scores)?;
-    let flat = |a: &Array2<f32>| a.as_standard_layout().iter().copied().collect::<Vec<f32>>();
-    vpr_data::npy::write(&dir.join("db_descriptors.npy"), &[db_desc.nrows(), db_desc.ncols()], &flat(db_desc))?;
-    vpr_data::npy::write(&dir.join("query_descriptors.npy"), &[q_desc.nrows(), q_desc.ncols()], &flat(q_desc))
+    let write = |name: &str, a: &Array2<f32>| {
+        let a = a.as_standard_layout();
+        vpr_data::npy::write(&dir.join(name), &[a.nrows(), a.ncols()], a.as_slice().expect("standard layout"))
+    };
+    write("db_descriptors.npy", db_desc)?;
+    // Leave-one-out queries are the database images: their descriptors are db_descriptors.npy.
+    match q_desc {
+        Some(q) => write("query_descriptors.npy", q),
+        None => Ok(()),
+    }
 }

@@ -3,13 +3,16 @@
 
 pub mod figures;
 pub mod files;
+pub mod grid;
+pub mod outcome_map;
+pub mod resume;
 pub mod score;
 pub mod tables;
 
 use serde::Serialize;
 
-use crate::subset::Excluded;
-pub use score::{score, Entry, ScoreConfig, Scores};
+use vpr_dataset::subset::Excluded;
+pub use score::{score, Entry, ScoreConfig, Scores, Truth, TruthList};
 
 /// How queries were counted — printed in report.md and stored in report.json, so a number is
 /// never read without its denominator.

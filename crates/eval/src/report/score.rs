@@ -5,12 +5,11 @@
 use serde::Serialize;
 use vpr_geo::EstimateConfig;
 
-use crate::dataset::{Dataset, Positives};
-use crate::evaluate::{evaluate, EvalConfig, ThresholdReport};
-use crate::metrics::{MetricsConfig, Outcomes};
-use crate::plot::outcome_map::class_of;
+use crate::metrics::{self, MetricsConfig, Outcomes};
 use crate::position_error::{is_geographic, position_errors, stats, ErrorStats};
-use crate::truth::{ground_truth, TruthSource, TruthUsed};
+use crate::report::outcome_map::class_of;
+use vpr_dataset::truth::{ground_truths_filtered, TruthFilter, TruthSource, TruthUsed};
+use vpr_dataset::{Dataset, Positives};
 
 /// How to score.
 #[derive(Debug, Clone)]
@@ -20,10 +19,18 @@ pub struct ScoreConfig {
     /// Tolerances in frame steps for the D sweep of frame-index datasets.
     pub frame_tolerances: Vec<f64>,
     pub truth: TruthSource,
+    /// Positives must look within this many degrees of the query's heading (when both are
+    /// known). None: headings are ignored, except on leave-one-out sets with headings, where
+    /// [`DEFAULT_LOO_HEADING_TOLERANCE`] applies (a view of the same corner looking another way is
+    /// another scene).
+    pub heading_tolerance_deg: Option<f64>,
     /// Recall and precision are reported for N = 1..=max_n.
     pub max_n: usize,
     pub estimate: EstimateConfig,
 }
+
+/// Heading tolerance of leave-one-out sets when none is given: views 90 degrees apart differ.
+pub const DEFAULT_LOO_HEADING_TOLERANCE: f64 = 45.0;
 
 impl Default for ScoreConfig {
     fn default() -> Self {
@@ -31,6 +38,7 @@ impl Default for ScoreConfig {
             thresholds: vec![10.0, 20.0, 25.0, 30.0, 40.0, 50.0],
             frame_tolerances: vec![0.0, 1.0, 2.0, 3.0, 5.0, 10.0],
             truth: TruthSource::Auto,
+            heading_tolerance_deg: None,
             max_n: 50,
             estimate: EstimateConfig::default(),
         }
@@ -110,12 +118,11 @@ pub struct Scores {
     pub positives: Vec<Vec<usize>>,
 }
 
-fn entry(t: &ThresholdReport, unit: Option<&str>) -> Entry {
-    let m = &t.metrics;
+fn entry(list: &TruthList, m: &metrics::Metrics) -> Entry {
     Entry {
-        threshold: t.threshold,
-        unit: t.threshold.and(unit.map(str::to_string)),
-        truth: match t.truth {
+        threshold: list.threshold,
+        unit: list.threshold.and(list.unit.map(str::to_string)),
+        truth: match list.used {
             TruthUsed::Annotations => "annotations".into(),
             TruthUsed::Coordinates => "coordinates".into(),
         },
@@ -124,6 +131,75 @@ fn entry(t: &ThresholdReport, unit: Option<&str>) -> Entry {
         recall: m.recall.iter().map(|r| r.1).collect(),
         precision: m.precision.iter().map(|r| r.1).collect(),
         outcomes: m.outcomes,
+    }
+}
+
+/// One ground truth: the positives of every query at one threshold (or the dataset's list).
+#[derive(Debug, Clone)]
+pub struct TruthList {
+    /// None for a dataset's threshold-free list.
+    pub threshold: Option<f64>,
+    pub unit: Option<&'static str>,
+    pub used: TruthUsed,
+    pub positives: Vec<Vec<usize>>,
+}
+
+/// Every ground truth a report uses, computed once per dataset and shared by all methods.
+#[derive(Debug, Clone)]
+pub struct Truth {
+    /// The sweep, ordered by D (with a dataset's own list first when it has one).
+    pub lists: Vec<TruthList>,
+    /// Index of the main ground truth in `lists`.
+    pub main: usize,
+    /// Leave-one-out: per query, the database images a ranking must skip (its own panorama and
+    /// those declared identical); None for other protocols.
+    pub excluded: Option<Vec<Vec<usize>>>,
+    /// The heading tolerance applied (degrees), if any.
+    pub heading_tolerance_deg: Option<f64>,
+}
+
+impl Truth {
+    pub fn new(ds: &Dataset, cfg: &ScoreConfig) -> crate::Result<Truth> {
+        let has_headings = ds.db.iter().chain(&ds.queries).any(|i| i.heading_deg.is_some());
+        let tol = cfg.heading_tolerance_deg.or((ds.leave_one_out && has_headings).then_some(DEFAULT_LOO_HEADING_TOLERANCE));
+        let filter = TruthFilter { heading_tolerance_deg: tol };
+        let fixed = matches!(ds.positives, Some(Positives::Fixed(_))) && cfg.truth != TruthSource::Coordinates;
+        let (sweep_ts, unit) = sweep_thresholds(ds, cfg);
+        let mut lists = Vec::new();
+        let main;
+        if fixed {
+            let (p, used) = ground_truths_filtered(ds, &[0.0], cfg.truth, &filter)?.pop().expect("one list");
+            lists.push(TruthList { threshold: None, unit: None, used, positives: p });
+            main = 0;
+            // The list has no D; a sweep needs every position.
+            if all_positioned(ds) && !sweep_ts.is_empty() {
+                for (&d, (p, used)) in sweep_ts.iter().zip(ground_truths_filtered(ds, &sweep_ts, TruthSource::Coordinates, &filter)?) {
+                    lists.push(TruthList { threshold: Some(d), unit: Some(unit), used, positives: p });
+                }
+            }
+        } else {
+            if sweep_ts.is_empty() {
+                return Err(crate::EvalError::Invalid("no distance thresholds configured".into()));
+            }
+            for (&d, (p, used)) in sweep_ts.iter().zip(ground_truths_filtered(ds, &sweep_ts, cfg.truth, &filter)?) {
+                lists.push(TruthList { threshold: Some(d), unit: Some(unit), used, positives: p });
+            }
+            let main_d = main_threshold(ds, &sweep_ts).expect("sweep is not empty");
+            main = lists.iter().position(|l| l.threshold.is_some_and(|t| (t - main_d).abs() < 1e-9)).expect("main threshold is swept");
+        }
+        let excluded = ds.leave_one_out.then(|| vpr_dataset::protocol::exclusions(ds));
+        Ok(Truth { lists, main, excluded, heading_tolerance_deg: tol })
+    }
+
+    /// The main ground truth's positives.
+    pub fn positives(&self) -> &[Vec<usize>] {
+        &self.lists[self.main].positives
+    }
+
+    /// The largest number of database images any query must skip (0 without exclusions): a
+    /// ranking asked for N results keeps N after dropping them if it first retrieves N + this.
+    pub fn max_excluded(&self) -> usize {
+        self.excluded.as_ref().map_or(0, |e| e.iter().map(Vec::len).max().unwrap_or(0))
     }
 }
 
@@ -171,39 +247,26 @@ pub fn main_threshold(ds: &Dataset, ts: &[f64]) -> Option<f64> {
     ds.default_threshold.filter(|&d| has(d)).or(if has(25.0) { Some(25.0) } else { None }).or(ts.first().copied())
 }
 
-/// Score `ranking` (per query: (database index, score), best first) on `ds`.
-pub fn score(ds: &Dataset, ranking: &[Vec<(usize, f32)>], cfg: &ScoreConfig) -> crate::Result<Scores> {
+/// Score `ranking` (per query: (database index, score), best first) on `ds` against the ground
+/// truths of `truth` ([`Truth::new`] of the same dataset and config).
+pub fn score(ds: &Dataset, truth: &Truth, ranking: &[Vec<(usize, f32)>], cfg: &ScoreConfig) -> crate::Result<Scores> {
     let ids: Vec<Vec<usize>> = ranking.iter().map(|r| r.iter().map(|h| h.0).collect()).collect();
-    let metrics = MetricsConfig { ns: (1..=cfg.max_n).collect(), curve_max: cfg.max_n };
-    let fixed = matches!(ds.positives, Some(Positives::Fixed(_))) && cfg.truth != TruthSource::Coordinates;
-    let (sweep_ts, unit) = sweep_thresholds(ds, cfg);
-    let mut sweep = Vec::new();
-    let mut main_d = None;
-    let main;
-    if fixed {
-        let r = evaluate(ds, &ids, &EvalConfig { thresholds: vec![], truth: cfg.truth, metrics: metrics.clone() })?;
-        main = entry(&r.per_threshold[0], None);
-        sweep.push(main.clone());
-        // The list has no D; a sweep needs every position.
-        if all_positioned(ds) && !sweep_ts.is_empty() {
-            let r = evaluate(
-                ds,
-                &ids,
-                &EvalConfig { thresholds: sweep_ts.clone(), truth: TruthSource::Coordinates, metrics: metrics.clone() },
-            )?;
-            sweep.extend(r.per_threshold.iter().map(|t| entry(t, Some(unit))));
+    metrics::validate_rankings(&ids, ds.queries.len(), ds.db.len())?;
+    if let Some(ex) = &truth.excluded {
+        for (q, r) in ids.iter().enumerate() {
+            if let Some(&bad) = r.iter().find(|i| ex[q].binary_search(i).is_ok()) {
+                return Err(crate::EvalError::Invalid(format!("query {q}'s ranking holds database image {bad}, which leave-one-out excludes")));
+            }
         }
-    } else {
-        let r = evaluate(ds, &ids, &EvalConfig { thresholds: sweep_ts.clone(), truth: cfg.truth, metrics: metrics.clone() })?;
-        main_d = main_threshold(ds, &sweep_ts);
-        sweep.extend(r.per_threshold.iter().map(|t| entry(t, Some(unit))));
-        main = sweep
-            .iter()
-            .find(|e| e.threshold.zip(main_d).is_some_and(|(a, b)| (a - b).abs() < 1e-9))
-            .cloned()
-            .expect("main threshold is swept");
     }
-    let (positives, _) = ground_truth(ds, main_d.unwrap_or(0.0), cfg.truth)?;
+    let mcfg = MetricsConfig { ns: (1..=cfg.max_n).collect(), curve_max: cfg.max_n };
+    let sweep: Vec<Entry> = truth
+        .lists
+        .iter()
+        .map(|l| Ok(entry(l, &metrics::compute(&ids, &l.positives, ds.db.len(), &mcfg)?)))
+        .collect::<crate::Result<_>>()?;
+    let main = sweep[truth.main].clone();
+    let positives = truth.positives().to_vec();
     let first_correct: Vec<Option<usize>> =
         ids.iter().zip(&positives).map(|(r, p)| r.iter().position(|i| p.contains(i)).map(|k| k + 1)).collect();
     let classes = first_correct.iter().zip(&positives).map(|(f, p)| class_of(*f, !p.is_empty())).collect();
@@ -237,7 +300,7 @@ pub fn score(ds: &Dataset, ranking: &[Vec<(usize, f32)>], cfg: &ScoreConfig) -> 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::dataset::Item;
+    use vpr_dataset::Item;
     use vpr_geo::Position;
 
     #[test]
@@ -249,10 +312,11 @@ mod tests {
             queries: (0..3).map(|i| Item::new(format!("q{i}")).at(f(i))).collect(),
             positives: Some(Positives::Fixed(vec![vec![0], vec![1], vec![2]])),
             default_threshold: None,
+            leave_one_out: false,
         };
         let ranking = vec![vec![(0, 0.9), (1, 0.5)], vec![(0, 0.9), (1, 0.8)], vec![(4, 0.9), (3, 0.1)]];
         let cfg = ScoreConfig { frame_tolerances: vec![0.0, 1.0], max_n: 2, ..Default::default() };
-        let s = score(&ds, &ranking, &cfg).unwrap();
+        let s = score(&ds, &Truth::new(&ds, &cfg).unwrap(), &ranking, &cfg).unwrap();
         assert_eq!(s.main.threshold, None);
         assert_eq!(s.main.recall, vec![1.0 / 3.0, 2.0 / 3.0]);
         assert_eq!(s.main.precision, vec![1.0 / 3.0, 1.0 / 3.0]);

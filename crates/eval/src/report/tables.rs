@@ -94,7 +94,7 @@ pub fn markdown(r: &RunReport) -> String {
         for (set, list) in [("database", &i.excluded_db), ("query", &i.excluded_queries)] {
             for e in list {
                 let detail = match &e.reason {
-                    crate::subset::Reason::Unreadable(m) => format!("unreadable: {}", m.replace('|', "/")),
+                    vpr_dataset::subset::Reason::Unreadable(m) => format!("unreadable: {}", m.replace('|', "/")),
                     other => other.key().to_string(),
                 };
                 let _ = writeln!(o, "| {set} | `{}` | {detail} |", e.path);

@@ -13,7 +13,7 @@
 use serde::{Deserialize, Serialize};
 
 use crate::error::{shape_err, PoolError, Result};
-use crate::kmeans::Codebook;
+use vpr_linalg::Codebook;
 use crate::local::{l2_normalize, LocalFeatures};
 
 /// Inverse document frequencies of a `K`-word vocabulary.

@@ -15,7 +15,7 @@ pub mod vlad;
 
 pub use bow::{bow, word_histogram, Idf};
 pub use global::{gem, mac, spoc, GemInput, GEM_EPS};
-pub use pyramid::{mop, patch_index, patch_vlads, spvp, MopAggregate, MopConfig, PyramidLayout, SpvpConfig, SpvpPca, SpvpProjection, DEFAULT_LEVELS};
+pub use pyramid::{mop, patch_index, patch_vlads, spvp, LevelWeights, MopAggregate, MopConfig, PyramidLayout, SpvpConfig, SpvpPca, SpvpProjection, DEFAULT_LEVELS};
 pub use rmac::{rmac, rmac_features, rmac_regions, Region, DEFAULT_RMAC_LEVELS};
-pub use spec::{PoolInput, PoolingMethod, DEFAULT_GEM_P};
+pub use spec::{PoolInput, PoolingMethod, VladVariant, DEFAULT_GEM_P};
 pub use vlad::{netvlad_alpha, netvlad_soft, normalize_vlad, vlad, VladNorm, DEFAULT_NETVLAD_ALPHA};

@@ -56,10 +56,10 @@ use ndarray::ArrayView2;
 use serde::{Deserialize, Serialize};
 
 use crate::error::{shape_err, PoolError, Result};
-use crate::kmeans::Codebook;
+use vpr_linalg::Codebook;
 use crate::local::{l2_normalize, LocalFeatures};
 use crate::methods::vlad::{add_residuals, check_codebook, normalize_vlad, VladNorm};
-use crate::pca::{Pca, PcaConfig};
+use vpr_linalg::pca::{Pca, PcaConfig};
 
 /// The paper's pyramid: 1x1, 2x2 and 4x4 grids.
 pub const DEFAULT_LEVELS: [usize; 3] = [1, 2, 4];
@@ -159,13 +159,38 @@ pub fn patch_vlads(f: &LocalFeatures, codebook: &Codebook, levels: &[usize], nor
             let desc = f.desc.select(ndarray::Axis(0), &m);
             let w: Vec<u32> = m.iter().map(|&i| words[i]).collect();
             let mut acc = vec![0f64; bd];
-            add_residuals(desc.view(), &w, codebook, &mut acc);
+            add_residuals(desc.view(), &w, codebook, &mut acc, norm.residual);
             let mut v: Vec<f32> = acc.iter().map(|&a| a as f32).collect();
             normalize_vlad(&mut v, layout.d, norm);
             out.push(Some(v));
         }
     }
     Ok(out)
+}
+
+/// How much each pyramid level weighs in the SPVP similarity.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub enum LevelWeights {
+    /// Every non-empty patch block has unit norm, so a `g x g` level carries `g²` of the energy:
+    /// with `[1, 2, 4]` the 16 finest patches hold 16/21 of the similarity (the paper's
+    /// concatenation as written).
+    Patch,
+    /// Blocks of a `g x g` level are scaled by `1/g`, so every level carries the same energy:
+    /// the whole image counts as much as all its 4x4 patches together.
+    Equal,
+    /// One weight per level, multiplying its unit blocks.
+    Custom(Vec<f32>),
+}
+
+impl LevelWeights {
+    /// The factor for the blocks of level `i` (grid `g`).
+    pub fn factor(&self, i: usize, g: usize) -> f32 {
+        match self {
+            LevelWeights::Patch => 1.0,
+            LevelWeights::Equal => 1.0 / g as f32,
+            LevelWeights::Custom(w) => w.get(i).copied().unwrap_or(1.0),
+        }
+    }
 }
 
 /// Parameters of [`spvp`].
@@ -175,13 +200,15 @@ pub struct SpvpConfig {
     pub levels: Vec<usize>,
     /// Normalisation of each patch VLAD (default: all steps).
     pub norm: VladNorm,
+    /// Weight of each level (default: [`LevelWeights::Patch`]).
+    pub weights: LevelWeights,
     /// L2-normalise the concatenation (default `true`).
     pub final_l2: bool,
 }
 
 impl Default for SpvpConfig {
     fn default() -> Self {
-        Self { levels: DEFAULT_LEVELS.to_vec(), norm: VladNorm::default(), final_l2: true }
+        Self { levels: DEFAULT_LEVELS.to_vec(), norm: VladNorm::default(), weights: LevelWeights::Patch, final_l2: true }
     }
 }
 
@@ -198,10 +225,15 @@ pub fn spvp(f: &LocalFeatures, codebook: &Codebook, cfg: &SpvpConfig) -> Result<
     let blocks = patch_vlads(f, codebook, &cfg.levels, cfg.norm)?;
     let bd = codebook.k() * codebook.dim();
     let mut out = Vec::with_capacity(blocks.len() * bd);
-    for b in blocks {
-        match b {
-            Some(v) => out.extend_from_slice(&v),
-            None => out.resize(out.len() + bd, 0.0),
+    let mut blocks = blocks.into_iter();
+    for (i, &g) in cfg.levels.iter().enumerate() {
+        let w = cfg.weights.factor(i, g);
+        for b in blocks.by_ref().take(g * g) {
+            match b {
+                Some(v) if w == 1.0 => out.extend_from_slice(&v),
+                Some(v) => out.extend(v.iter().map(|x| x * w)),
+                None => out.resize(out.len() + bd, 0.0),
+            }
         }
     }
     if cfg.final_l2 {

@@ -10,10 +10,17 @@
 //! | `gem(p=3)` / `gem(3)`     | [`gem`]                        | p = 3          |
 //! | `rmac(l=3)` / `rmac(3)`   | [`rmac`] (needs the dense map) | 3 levels       |
 //! | `bow`                     | [`bow`] (TF-IDF if an IDF is given) |           |
-//! | `vlad`                    | [`vlad`]                       | all norm steps |
+//! | `vlad(pow=0.3,rn,nointra)`| [`vlad`]                       | all norm steps, √, plain residuals |
 //! | `netvlad-soft(alpha=100)` | [`netvlad_soft`]               | alpha = 100, NetVLAD norm |
 //! | `mop(1,2,4)`              | [`mop`]                        | levels 1,2,4, sum |
-//! | `spvp(1,2,4)`             | [`spvp`]                       | levels 1,2,4   |
+//! | `spvp(1,2,4,lw=equal,...)`| [`spvp`]                       | levels 1,2,4, patch weights |
+//!
+//! VLAD-family options (on `vlad` and `spvp`): `pow=A` power-normalisation exponent (0.5 is the
+//! signed square root; smaller flattens bursts more), `rn` residual normalisation (each residual
+//! scaled to unit length before summing: repeated structures cannot dominate a word), `nointra`
+//! no intra-normalisation. SPVP's level weights: `lw=patch` (default: every patch block unit
+//! norm, so the 4x4 level carries 16/21 of the similarity), `lw=equal` (each level the same
+//! energy), or `lw=1:0.5:0.25` (one factor per level).
 //!
 //! `Display` prints the canonical form (always with parameters, e.g.
 //! `gem(p=3)`, `rmac(l=3)`), which parses back to the same value.
@@ -35,16 +42,73 @@ use ndarray::ArrayView3;
 use serde::{Deserialize, Serialize};
 
 use crate::error::{PoolError, Result};
-use crate::kmeans::Codebook;
+use vpr_linalg::Codebook;
 use crate::local::LocalFeatures;
 use crate::methods::bow::{bow, Idf};
 use crate::methods::global::{gem, mac, spoc, GemInput};
-use crate::methods::pyramid::{mop, spvp, MopConfig, SpvpConfig, DEFAULT_LEVELS};
+use crate::methods::pyramid::{mop, spvp, LevelWeights, MopConfig, SpvpConfig, DEFAULT_LEVELS};
 use crate::methods::rmac::{rmac, DEFAULT_RMAC_LEVELS};
 use crate::methods::vlad::{netvlad_soft, vlad, VladNorm, DEFAULT_NETVLAD_ALPHA};
 
 /// Default GeM exponent (Radenović et al.).
 pub const DEFAULT_GEM_P: f32 = 3.0;
+
+/// The VLAD normalisation options a pipeline string can set (see the module docs).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct VladVariant {
+    /// Power-normalisation exponent.
+    pub alpha: f32,
+    pub intra: bool,
+    /// Residual normalisation.
+    pub residual: bool,
+}
+
+impl Default for VladVariant {
+    fn default() -> Self {
+        VladVariant { alpha: 0.5, intra: true, residual: false }
+    }
+}
+
+impl VladVariant {
+    pub fn norm(&self) -> VladNorm {
+        VladNorm { intra: self.intra, alpha: self.alpha, residual: self.residual, ..VladNorm::default() }
+    }
+
+    /// The non-default options, in canonical order.
+    fn args(&self) -> Vec<String> {
+        let d = VladVariant::default();
+        let mut out = Vec::new();
+        if self.alpha != d.alpha {
+            out.push(format!("pow={}", self.alpha));
+        }
+        if !self.intra {
+            out.push("nointra".into());
+        }
+        if self.residual {
+            out.push("rn".into());
+        }
+        out
+    }
+
+    /// Applies one option; false if `arg` is not a VLAD option.
+    fn apply(&mut self, arg: &str) -> std::result::Result<bool, String> {
+        match arg.split_once('=') {
+            Some(("pow", v)) => {
+                self.alpha = v.parse::<f32>().ok().filter(|a| a.is_finite() && *a > 0.0 && *a <= 1.0).ok_or(format!("pow={v}: an exponent in (0, 1]"))?;
+                Ok(true)
+            }
+            None if arg == "rn" => {
+                self.residual = true;
+                Ok(true)
+            }
+            None if arg == "nointra" => {
+                self.intra = false;
+                Ok(true)
+            }
+            _ => Ok(false),
+        }
+    }
+}
 
 /// A pooling method with its parameters.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -54,10 +118,10 @@ pub enum PoolingMethod {
     Gem { p: f32 },
     Rmac { levels: usize },
     Bow,
-    Vlad,
+    Vlad { variant: VladVariant },
     NetVladSoft { alpha: f32 },
     Mop { levels: Vec<usize> },
-    Spvp { levels: Vec<usize> },
+    Spvp { levels: Vec<usize>, weights: LevelWeights, variant: VladVariant },
 }
 
 /// Everything a pooling method may need for one image. Only `features` is
@@ -108,10 +172,10 @@ impl PoolingMethod {
             PoolingMethod::Gem { p: DEFAULT_GEM_P },
             PoolingMethod::Rmac { levels: DEFAULT_RMAC_LEVELS },
             PoolingMethod::Bow,
-            PoolingMethod::Vlad,
+            PoolingMethod::Vlad { variant: VladVariant::default() },
             PoolingMethod::NetVladSoft { alpha: DEFAULT_NETVLAD_ALPHA },
             PoolingMethod::Mop { levels: DEFAULT_LEVELS.to_vec() },
-            PoolingMethod::Spvp { levels: DEFAULT_LEVELS.to_vec() },
+            PoolingMethod::spvp(&DEFAULT_LEVELS),
         ]
     }
 
@@ -120,7 +184,7 @@ impl PoolingMethod {
         matches!(
             self,
             PoolingMethod::Bow
-                | PoolingMethod::Vlad
+                | PoolingMethod::Vlad { .. }
                 | PoolingMethod::NetVladSoft { .. }
                 | PoolingMethod::Mop { .. }
                 | PoolingMethod::Spvp { .. }
@@ -133,9 +197,9 @@ impl PoolingMethod {
         match self {
             PoolingMethod::Mac | PoolingMethod::Spoc | PoolingMethod::Gem { .. } | PoolingMethod::Rmac { .. } => d,
             PoolingMethod::Bow => k,
-            PoolingMethod::Vlad | PoolingMethod::NetVladSoft { .. } => k * d,
+            PoolingMethod::Vlad { .. } | PoolingMethod::NetVladSoft { .. } => k * d,
             PoolingMethod::Mop { levels } => levels.len() * k * d,
-            PoolingMethod::Spvp { levels } => levels.iter().map(|g| g * g).sum::<usize>() * k * d,
+            PoolingMethod::Spvp { levels, .. } => levels.iter().map(|g| g * g).sum::<usize>() * k * d,
         }
     }
 
@@ -156,11 +220,25 @@ impl PoolingMethod {
                 rmac(dense, *levels)
             }
             PoolingMethod::Bow => bow(f, cb()?, input.idf),
-            PoolingMethod::Vlad => vlad(f, cb()?, VladNorm::default()),
+            PoolingMethod::Vlad { variant } => vlad(f, cb()?, variant.norm()),
             PoolingMethod::NetVladSoft { alpha } => netvlad_soft(f, cb()?, *alpha, VladNorm::netvlad()),
             PoolingMethod::Mop { levels } => mop(f, cb()?, &MopConfig::with_levels(levels)),
-            PoolingMethod::Spvp { levels } => spvp(f, cb()?, &SpvpConfig::with_levels(levels)),
+            PoolingMethod::Spvp { levels, weights, variant } => {
+                let cfg = SpvpConfig { levels: levels.clone(), norm: variant.norm(), weights: weights.clone(), ..SpvpConfig::default() };
+                spvp(f, cb()?, &cfg)
+            }
         }
+    }
+
+    /// SPVP over `levels` with the paper's defaults (patch weights, square-root power, plain
+    /// residuals).
+    pub fn spvp(levels: &[usize]) -> PoolingMethod {
+        PoolingMethod::Spvp { levels: levels.to_vec(), weights: LevelWeights::Patch, variant: VladVariant::default() }
+    }
+
+    /// Plain VLAD.
+    pub fn vlad() -> PoolingMethod {
+        PoolingMethod::Vlad { variant: VladVariant::default() }
     }
 
     /// Canonical name without parameters.
@@ -171,7 +249,7 @@ impl PoolingMethod {
             PoolingMethod::Gem { .. } => "gem",
             PoolingMethod::Rmac { .. } => "rmac",
             PoolingMethod::Bow => "bow",
-            PoolingMethod::Vlad => "vlad",
+            PoolingMethod::Vlad { .. } => "vlad",
             PoolingMethod::NetVladSoft { .. } => "netvlad-soft",
             PoolingMethod::Mop { .. } => "mop",
             PoolingMethod::Spvp { .. } => "spvp",
@@ -190,7 +268,24 @@ impl fmt::Display for PoolingMethod {
             PoolingMethod::Rmac { levels } => write!(f, "rmac(l={levels})"),
             PoolingMethod::NetVladSoft { alpha } => write!(f, "netvlad-soft(alpha={alpha})"),
             PoolingMethod::Mop { levels } => write!(f, "mop({})", join(levels)),
-            PoolingMethod::Spvp { levels } => write!(f, "spvp({})", join(levels)),
+            PoolingMethod::Vlad { variant } => {
+                let a = variant.args();
+                if a.is_empty() {
+                    f.write_str("vlad")
+                } else {
+                    write!(f, "vlad({})", a.join(","))
+                }
+            }
+            PoolingMethod::Spvp { levels, weights, variant } => {
+                let mut a = vec![join(levels)];
+                match weights {
+                    LevelWeights::Patch => {}
+                    LevelWeights::Equal => a.push("lw=equal".into()),
+                    LevelWeights::Custom(w) => a.push(format!("lw={}", w.iter().map(|x| x.to_string()).collect::<Vec<_>>().join(":"))),
+                }
+                a.extend(variant.args());
+                write!(f, "spvp({})", a.join(","))
+            }
             other => f.write_str(other.name()),
         }
     }
@@ -253,7 +348,15 @@ impl FromStr for PoolingMethod {
             "mac" => no_args(PoolingMethod::Mac),
             "spoc" => no_args(PoolingMethod::Spoc),
             "bow" => no_args(PoolingMethod::Bow),
-            "vlad" => no_args(PoolingMethod::Vlad),
+            "vlad" => {
+                let mut variant = VladVariant::default();
+                for a in args.iter().flatten() {
+                    if !variant.apply(a).map_err(&err)? {
+                        return Err(err(format!("unknown vlad option {a:?} (pow=A, rn, nointra)")));
+                    }
+                }
+                Ok(PoolingMethod::Vlad { variant })
+            }
             "gem" => Ok(PoolingMethod::Gem {
                 p: scalar(&["p"])?.map(|v| positive_f32(&v)).transpose()?.unwrap_or(DEFAULT_GEM_P),
             }),
@@ -270,7 +373,31 @@ impl FromStr for PoolingMethod {
                     .unwrap_or(DEFAULT_NETVLAD_ALPHA),
             }),
             "mop" => Ok(PoolingMethod::Mop { levels: level_list()? }),
-            "spvp" => Ok(PoolingMethod::Spvp { levels: level_list()? }),
+            "spvp" => {
+                let (mut levels, mut weights, mut variant) = (Vec::new(), LevelWeights::Patch, VladVariant::default());
+                for a in args.iter().flatten() {
+                    if let Some(w) = a.strip_prefix("lw=") {
+                        weights = match w {
+                            "patch" => LevelWeights::Patch,
+                            "equal" => LevelWeights::Equal,
+                            list => LevelWeights::Custom(
+                                list.split(':').map(|x| positive_f32(x)).collect::<Result<Vec<f32>>>()?,
+                            ),
+                        };
+                    } else if !variant.apply(a).map_err(&err)? {
+                        levels.push(positive_usize(a)?);
+                    }
+                }
+                if levels.is_empty() {
+                    levels = DEFAULT_LEVELS.to_vec();
+                }
+                if let LevelWeights::Custom(w) = &weights {
+                    if w.len() != levels.len() {
+                        return Err(err(format!("lw= gives {} weights for {} levels", w.len(), levels.len())));
+                    }
+                }
+                Ok(PoolingMethod::Spvp { levels, weights, variant })
+            }
             "" => Err(err("empty method name".into())),
             other => Err(err(format!(
                 "unknown method {other:?} (expected mac, spoc, gem, rmac, bow, vlad, netvlad-soft, mop or spvp)"

@@ -23,9 +23,9 @@ use ndarray::{Array2, ArrayView2, Axis};
 use serde::{Deserialize, Serialize};
 
 use crate::error::{shape_err, PoolError, Result};
-use crate::kmeans::Codebook;
+use vpr_linalg::Codebook;
 use crate::local::{l2_normalize, LocalFeatures};
-use crate::nearest::CHUNK_ROWS;
+use vpr_linalg::nearest::CHUNK_ROWS;
 
 /// Default soft-assignment sharpness for L2-normalised 40-D descriptors.
 ///
@@ -39,20 +39,34 @@ use crate::nearest::CHUNK_ROWS;
 pub const DEFAULT_NETVLAD_ALPHA: f32 = 100.0;
 
 /// Which normalisation steps to apply after the residual sums.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct VladNorm {
     /// Step 2: L2-normalise each word block.
     pub intra: bool,
-    /// Step 3: signed square root.
+    /// Step 3: power normalisation `sign(v)·|v|^alpha`.
     pub power: bool,
     /// Step 4: L2-normalise the whole vector.
     pub l2: bool,
+    /// Exponent of the power normalisation (0.5: signed square root). Smaller values flatten
+    /// bursts further (Jégou et al. 2012 report 0.2 helps with dense features).
+    #[serde(default = "default_alpha")]
+    pub alpha: f32,
+    /// Residual normalisation (Delhumeau et al. 2013): each residual `x - c_k` is scaled to unit
+    /// length before it is summed, so a descriptor counts by its direction only and a burst of
+    /// near-identical descriptors (a repeated window, a facade's tiles) cannot dominate a word by
+    /// its residuals' size.
+    #[serde(default)]
+    pub residual: bool,
+}
+
+fn default_alpha() -> f32 {
+    0.5
 }
 
 impl Default for VladNorm {
-    /// All steps on (the normalisation VLAD and SPVP use).
+    /// All steps on (the normalisation VLAD and SPVP use), square root, plain residuals.
     fn default() -> Self {
-        Self { intra: true, power: true, l2: true }
+        Self { intra: true, power: true, l2: true, alpha: 0.5, residual: false }
     }
 }
 
@@ -60,12 +74,12 @@ impl VladNorm {
     /// NetVLAD's normalisation: intra-normalisation and global L2, no power
     /// normalisation.
     pub fn netvlad() -> Self {
-        Self { intra: true, power: false, l2: true }
+        Self { power: false, ..Self::default() }
     }
 
     /// Raw residual sums.
     pub fn none() -> Self {
-        Self { intra: false, power: false, l2: false }
+        Self { intra: false, power: false, l2: false, ..Self::default() }
     }
 }
 
@@ -75,7 +89,11 @@ pub fn normalize_vlad(v: &mut [f32], d: usize, norm: VladNorm) {
         v.chunks_mut(d).for_each(l2_normalize);
     }
     if norm.power {
-        v.iter_mut().for_each(|x| *x = x.signum() * x.abs().sqrt());
+        if norm.alpha == 0.5 {
+            v.iter_mut().for_each(|x| *x = x.signum() * x.abs().sqrt());
+        } else {
+            v.iter_mut().for_each(|x| *x = x.signum() * x.abs().powf(norm.alpha));
+        }
     }
     if norm.l2 {
         l2_normalize(v);
@@ -91,14 +109,25 @@ pub(crate) fn check_codebook(f: &LocalFeatures, codebook: &Codebook) -> Result<(
 }
 
 /// Adds the residual `x - c_w` of each row `x` of `desc` to block `w` of
-/// `out` (`K*D`, word-major), accumulating in f64 via `acc`.
-pub(crate) fn add_residuals(desc: ArrayView2<f32>, words: &[u32], codebook: &Codebook, acc: &mut [f64]) {
+/// `out` (`K*D`, word-major), accumulating in f64 via `acc`; with `unit`, each residual is
+/// scaled to unit length first (residual normalisation).
+pub(crate) fn add_residuals(desc: ArrayView2<f32>, words: &[u32], codebook: &Codebook, acc: &mut [f64], unit: bool) {
     let d = codebook.dim();
+    let mut r = vec![0f64; d];
     for (row, &w) in desc.rows().into_iter().zip(words) {
         let w = w as usize;
         let c = codebook.centroids.row(w);
-        for ((a, &x), &cv) in acc[w * d..(w + 1) * d].iter_mut().zip(row.iter()).zip(c.iter()) {
-            *a += f64::from(x - cv);
+        for ((ri, &x), &cv) in r.iter_mut().zip(row.iter()).zip(c.iter()) {
+            *ri = f64::from(x - cv);
+        }
+        let scale = if unit {
+            let n = r.iter().map(|v| v * v).sum::<f64>().sqrt();
+            if n > 1e-12 { 1.0 / n } else { 0.0 }
+        } else {
+            1.0
+        };
+        for (a, ri) in acc[w * d..(w + 1) * d].iter_mut().zip(&r) {
+            *a += ri * scale;
         }
     }
 }
@@ -110,7 +139,7 @@ pub fn vlad(f: &LocalFeatures, codebook: &Codebook, norm: VladNorm) -> Result<Ve
     let mut acc = vec![0f64; k * d];
     if !f.is_empty() {
         let words = codebook.assign(f.desc.view())?;
-        add_residuals(f.desc.view(), &words, codebook, &mut acc);
+        add_residuals(f.desc.view(), &words, codebook, &mut acc, norm.residual);
     }
     let mut v: Vec<f32> = acc.iter().map(|&a| a as f32).collect();
     normalize_vlad(&mut v, d, norm);

@@ -1,10 +1,10 @@
 use ndarray::{array, Array2, Array3};
 
 use super::{assert_close, features, norm, normal, rng};
-use crate::kmeans::Codebook;
-use crate::local::{all_locations, LocalFeatures};
+use vpr_linalg::Codebook;
+use crate::local::LocalFeatures;
 use crate::methods::*;
-use crate::pca::PcaConfig;
+use vpr_linalg::pca::PcaConfig;
 
 /// Codebook c0 = (0, 0), c1 = (4, 0).
 fn two_words() -> Codebook {
@@ -251,10 +251,10 @@ fn rmac_regions_and_pooling() {
     let map = Array3::from_shape_simple_fn((5, 7, 9), || normal(&mut r).max(0.0));
     // One level on a square map is a single full region: R-MAC = MAC.
     let sq = Array3::from_shape_simple_fn((5, 6, 6), || normal(&mut r).max(0.0));
-    let dense = all_locations(sq.view(), 1.0, false).expect("dense");
+    let dense = LocalFeatures::from_map(sq.view(), 1.0, false).expect("dense");
     assert_close(&rmac(sq.view(), 1).expect("rmac"), &mac(&dense).expect("mac"), 1e-6, "rmac(l=1)");
     // The feature-set version on all locations equals the dense version.
-    let all = all_locations(map.view(), 16.0, false).expect("all");
+    let all = LocalFeatures::from_map(map.view(), 16.0, false).expect("all");
     assert_close(&rmac_features(&all, 16.0, 3).expect("rmac f"), &rmac(map.view(), 3).expect("rmac"), 1e-6, "rmac_features");
     assert!(rmac(map.view(), 0).is_err());
 }
@@ -272,14 +272,14 @@ fn pooling_method_parse_and_display() {
         ("rmac", PoolingMethod::Rmac { levels: 3 }),
         ("rmac(l=2)", PoolingMethod::Rmac { levels: 2 }),
         ("bow", PoolingMethod::Bow),
-        ("vlad", PoolingMethod::Vlad),
+        ("vlad", PoolingMethod::vlad()),
         ("netvlad-soft", PoolingMethod::NetVladSoft { alpha: 100.0 }),
         ("netvlad_soft(alpha=20)", PoolingMethod::NetVladSoft { alpha: 20.0 }),
         ("mop", PoolingMethod::Mop { levels: vec![1, 2, 4] }),
         ("mop(1, 2)", PoolingMethod::Mop { levels: vec![1, 2] }),
-        ("spvp", PoolingMethod::Spvp { levels: vec![1, 2, 4] }),
-        ("spvp(1,2,4)", PoolingMethod::Spvp { levels: vec![1, 2, 4] }),
-        ("spvp(1,3)", PoolingMethod::Spvp { levels: vec![1, 3] }),
+        ("spvp", PoolingMethod::spvp(&[1, 2, 4])),
+        ("spvp(1,2,4)", PoolingMethod::spvp(&[1, 2, 4])),
+        ("spvp(1,3)", PoolingMethod::spvp(&[1, 3])),
     ];
     for (s, want) in cases {
         let got: PoolingMethod = s.parse().unwrap_or_else(|e| panic!("{s}: {e}"));
@@ -288,7 +288,7 @@ fn pooling_method_parse_and_display() {
         assert_eq!(shown.parse::<PoolingMethod>().expect("round trip"), got, "{shown}");
     }
     assert_eq!(PoolingMethod::Gem { p: 3.0 }.to_string(), "gem(p=3)");
-    assert_eq!(PoolingMethod::Spvp { levels: vec![1, 2, 4] }.to_string(), "spvp(1,2,4)");
+    assert_eq!(PoolingMethod::spvp(&[1, 2, 4]).to_string(), "spvp(1,2,4)");
     assert_eq!(PoolingMethod::NetVladSoft { alpha: 100.0 }.to_string(), "netvlad-soft(alpha=100)");
     for bad in ["", "foo", "mac(1)", "gem(p=-1)", "gem(q=2)", "spvp(0)", "spvp(1,2", "gem(1,2)", "rmac(l=0)"] {
         assert!(bad.parse::<PoolingMethod>().is_err(), "{bad:?} should not parse");
@@ -322,7 +322,7 @@ fn pool_dispatch() {
     let input = PoolInput::new(&f).with_codebook(&cb);
     let spvp_direct = spvp(&f, &cb, &SpvpConfig::default()).expect("spvp");
     assert_eq!("spvp".parse::<PoolingMethod>().expect("p").pool(&input).expect("pool"), spvp_direct);
-    let err = PoolingMethod::Vlad.pool(&PoolInput::new(&f)).expect_err("needs codebook");
+    let err = PoolingMethod::vlad().pool(&PoolInput::new(&f)).expect_err("needs codebook");
     assert!(err.to_string().contains("codebook"), "{err}");
     assert!(PoolingMethod::Rmac { levels: 3 }.pool(&input).is_err(), "needs dense map");
     for m in PoolingMethod::all_defaults() {
@@ -373,4 +373,40 @@ fn patch_index_edges() {
     assert_eq!(patch_index(648.0, 488.0, (640, 480), 4), 15);
     assert_eq!(patch_index(320.0, 0.0, (640, 480), 2), 1);
     assert_eq!(patch_index(319.9, 240.0, (640, 480), 2), 2);
+}
+
+/// The VLAD-family variants, by hand on the two-word codebook: residual normalisation sums
+/// unit residuals, a smaller power exponent flattens, equal level weights give every level the
+/// same energy; option strings round-trip.
+#[test]
+fn vlad_variants_by_hand_and_by_name() {
+    let cb = two_words();
+    // Word 0 gets residuals (1, 2) and (0, -1); word 1 gets (-1, 3).
+    let f = features(&[&[1.0, 2.0], &[0.0, -1.0], &[3.0, 3.0]], &[(1.0, 1.0), (2.0, 2.0), (3.0, 3.0)], (10, 10));
+    let raw_rn = vlad(&f, &cb, VladNorm { residual: true, ..VladNorm::none() }).expect("rn");
+    let s5 = 5f32.sqrt();
+    let t10 = 10f32.sqrt();
+    assert_close(&raw_rn, &[1.0 / s5, 2.0 / s5 - 1.0, -1.0 / t10, 3.0 / t10], 1e-6, "unit residuals summed");
+    let p3 = vlad(&f, &cb, VladNorm { alpha: 0.3, intra: false, l2: false, ..VladNorm::default() }).expect("pow");
+    assert_close(&p3, &[1.0, 1.0, -1.0, 3f32.powf(0.3)], 1e-6, "sign(v)|v|^0.3 of (1, 1, -1, 3)");
+
+    // Levels [1, 2] with every feature in one patch: 2 non-empty unit blocks. Patch weights give
+    // both 1/√2; equal weights scale the 2x2 level by 1/2 before the final L2.
+    let one = features(&[&[1.0, 2.0]], &[(1.0, 1.0)], (10, 10));
+    let eq = SpvpConfig { weights: LevelWeights::Equal, ..SpvpConfig::with_levels(&[1, 2]) };
+    let e = spvp(&one, &cb, &eq).expect("spvp");
+    let (l1, l2): (f32, f32) = (norm(&e[..4]), norm(&e[4..]));
+    assert!((l1 / l2 - 2.0).abs() < 1e-5, "level 1 : level 2 = 1 : 1/2, got {l1} : {l2}");
+
+    for s in ["vlad(pow=0.3,rn)", "vlad(nointra)", "spvp(1,2,lw=equal,rn)", "spvp(1,2,4,lw=1:0.5:0.25,pow=0.2)", "spvp(1,2)"] {
+        let m: PoolingMethod = s.parse().unwrap_or_else(|e| panic!("{s}: {e}"));
+        assert_eq!(m.to_string(), s, "canonical");
+    }
+    assert_eq!("vlad".parse::<PoolingMethod>().unwrap(), PoolingMethod::vlad());
+    assert!("vlad(pow=2)".parse::<PoolingMethod>().is_err());
+    assert!("vlad(fast)".parse::<PoolingMethod>().is_err());
+    assert!("spvp(1,2,lw=1:2:3)".parse::<PoolingMethod>().is_err(), "3 weights for 2 levels");
+    let p: crate::pipeline::PipelineSpec = "spvp(1,2,lw=equal,rn;k=64)".parse().unwrap();
+    assert_eq!(p.to_string(), "effnet-lite0/s16/top1000/pca40 | spvp(1,2,lw=equal,rn;k=64) | pca-w(2048)");
+    assert_eq!(p.to_string().parse::<crate::pipeline::PipelineSpec>().unwrap(), p);
 }

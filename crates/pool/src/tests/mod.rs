@@ -1,10 +1,7 @@
 //! Tests on hand-made inputs with known answers. Kept in one test binary to
 //! keep build times low.
 
-mod kmeans;
-mod local;
 mod methods;
-mod pca;
 
 use ndarray::Array2;
 use rand::SeedableRng;
@@ -42,22 +39,4 @@ pub(crate) fn assert_close(a: &[f32], b: &[f32], tol: f32, what: &str) {
 
 pub(crate) fn norm(v: &[f32]) -> f32 {
     v.iter().map(|x| x * x).sum::<f32>().sqrt()
-}
-
-/// CPU time (user + system) consumed by this process so far, from
-/// `/proc/self/stat` (Linux; 0 elsewhere). The timing tests report it next to
-/// wall time because the build machine is shared: CPU time / cores is what a
-/// run would take on an idle machine.
-pub(crate) fn cpu_seconds() -> f64 {
-    let Ok(stat) = std::fs::read_to_string("/proc/self/stat") else {
-        return 0.0;
-    };
-    // Fields after the parenthesised command name; utime and stime are the
-    // 14th and 15th fields overall, in clock ticks (100 per second on Linux).
-    let Some(rest) = stat.rsplit_once(')').map(|(_, r)| r) else {
-        return 0.0;
-    };
-    let fields: Vec<&str> = rest.split_whitespace().collect();
-    let ticks = |i: usize| fields.get(i).and_then(|v| v.parse::<f64>().ok()).unwrap_or(0.0);
-    (ticks(11) + ticks(12)) / 100.0
 }

@@ -1,0 +1,97 @@
+//! `vpr bench`: every benchmark of vpr beside the reference a user would pick instead (FAISS,
+//! numpy / scikit-learn, ONNX Runtime), run in one process so both sides see the same machine,
+//! printed as tables with ratios. The Python sides are embedded scripts ([`scripts`]).
+
+pub mod backbone;
+pub mod kmeans_pca;
+pub mod query;
+pub mod scripts;
+pub mod search;
+
+use anyhow::Result;
+use clap::{Args, Subcommand};
+use std::path::{Path, PathBuf};
+
+#[derive(Subcommand)]
+pub enum BenchCmd {
+    /// Backbone throughput at 640x480, batch 1 and 8, against bare ONNX Runtime.
+    Backbone(backbone::BackboneArgs),
+    /// Time per Lloyd iteration of the codebook k-means (1M x 40-D, k = 256) beside FAISS.
+    Kmeans(KmeansArgs),
+    /// PCA fit beside numpy / scikit-learn on the same matrices.
+    Pca(PcaArgs),
+    /// Index build time, bytes per vector, QPS and recall of exact and IVF-PQ search beside FAISS.
+    Search(query::SearchArgs),
+    /// One photo from file to ranked places (decode, CNN, pooling, search), per stage.
+    Query(query::QueryArgs),
+}
+
+#[derive(Args)]
+pub struct KmeansArgs {
+    #[arg(long, default_value_t = 1_000_000)]
+    points: usize,
+    #[arg(long, default_value_t = 40)]
+    dim: usize,
+    #[arg(long, default_value_t = 256)]
+    k: usize,
+    /// Lloyd iterations, both sides.
+    #[arg(long, default_value_t = 10)]
+    iters: usize,
+    /// Threads for both sides (0: one per core).
+    #[arg(long, default_value_t = 0)]
+    threads: usize,
+    /// Skip the FAISS side.
+    #[arg(long)]
+    no_faiss: bool,
+}
+
+#[derive(Args)]
+pub struct PcaArgs {
+    /// Threads for both sides (0: one per core).
+    #[arg(long, default_value_t = 0)]
+    threads: usize,
+    /// Skip the numpy / scikit-learn side.
+    #[arg(long)]
+    no_baselines: bool,
+}
+
+
+pub fn run(home: &Path, cmd: BenchCmd) -> Result<()> {
+    match cmd {
+        BenchCmd::Backbone(a) => backbone::backbone(home, a),
+        BenchCmd::Search(a) => query::search(a),
+        BenchCmd::Query(a) => query::query(home, a),
+        BenchCmd::Kmeans(a) => {
+            let cfg = kmeans_pca::KMeansBenchConfig {
+                n_points: a.points,
+                dim: a.dim,
+                k: a.k,
+                iters: a.iters,
+                threads: a.threads,
+                faiss: !a.no_faiss,
+                ..Default::default()
+            };
+            println!("{}", kmeans_pca::kmeans_bench(&cfg)?);
+            Ok(())
+        }
+        BenchCmd::Pca(a) => {
+            let cfg = kmeans_pca::PcaBenchConfig { threads: a.threads, baselines: !a.no_baselines, ..Default::default() };
+            println!("{}", kmeans_pca::pca_bench(&cfg)?);
+            Ok(())
+        }
+    }
+}
+
+/// A file of the project's shared test data (`shared/data/<rel>` beside the working directory or
+/// one of its ancestors, or under `$VPR_SHARED_DATA`), when it is there. Benchmarks use it for
+/// real inputs (the Tokyo 24/7 image, Daejeon520 positions) and fall back to generated ones.
+pub fn shared_data(rel: &str) -> Option<PathBuf> {
+    if let Ok(root) = std::env::var("VPR_SHARED_DATA") {
+        let p = Path::new(&root).join(rel);
+        if p.exists() {
+            return Some(p);
+        }
+    }
+    let cwd = std::env::current_dir().ok()?;
+    cwd.ancestors().map(|a| a.join("shared/data").join(rel)).find(|p| p.exists())
+}
