@@ -12,6 +12,7 @@ pub mod methods;
 pub mod metrics;
 pub mod position_error;
 pub mod report;
+pub mod rerank;
 
 pub use error::{EvalError, Result};
 pub use evaluate::{evaluate, EvalConfig, Report, ThresholdReport};

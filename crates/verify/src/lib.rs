@@ -26,6 +26,7 @@ pub mod matching;
 pub mod quant;
 pub mod ransac;
 pub mod rerank;
+pub mod spec;
 pub mod synth;
 
 pub use error::VerifyError;
@@ -34,4 +35,5 @@ pub use linalg::Mat3;
 pub use matching::{match_descriptors, Correspondence, MatchConfig};
 pub use quant::{quantize_i8, to_f16, DbDescriptors, I8Scale, QuantizedI8};
 pub use ransac::{find_fundamental, find_homography, FundamentalSolver, RansacConfig, RansacResult, Scoring};
+pub use spec::RerankSpec;
 pub use rerank::{rerank, verify, CandidateFeatures, ModelKind, QueryFeatures, RerankConfig, RerankScore, Reranked, Verification, VerifyConfig};

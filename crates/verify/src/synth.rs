@@ -8,8 +8,6 @@ use crate::linalg::Mat3;
 use ndarray::Array2;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use std::io::{Read, Write};
-use std::path::Path;
 
 /// Image size the generators use (VGA, like the 640x480 XFeat inputs).
 pub const WIDTH: f64 = 640.0;
@@ -250,67 +248,6 @@ pub fn perturb(rng: &mut ChaCha8Rng, src: &Array2<f32>, noise: f32) -> Array2<f3
     let mut a = src.mapv(|v| v) + Array2::from_shape_fn(src.dim(), |_| gauss(rng) as f32 * noise / d.sqrt());
     crate::quant::l2_normalize_rows(&mut a);
     a
-}
-
-// ---------------------------------------------------------------------------------------------
-// .npy
-
-fn npy_header(descr: &str, shape: &[usize]) -> Vec<u8> {
-    let shape_s = match shape.len() {
-        1 => format!("({},)", shape[0]),
-        _ => format!("({})", shape.iter().map(|v| v.to_string()).collect::<Vec<_>>().join(", ")),
-    };
-    let mut h = format!("{{'descr': '{descr}', 'fortran_order': False, 'shape': {shape_s}, }}");
-    while (10 + h.len() + 1) % 64 != 0 {
-        h.push(' ');
-    }
-    h.push('\n');
-    let mut out = b"\x93NUMPY\x01\x00".to_vec();
-    out.extend_from_slice(&(h.len() as u16).to_le_bytes());
-    out.extend_from_slice(h.as_bytes());
-    out
-}
-
-/// Write a C-order f64 array.
-pub fn write_npy_f64(path: &Path, shape: &[usize], data: &[f64]) -> std::io::Result<()> {
-    assert_eq!(shape.iter().product::<usize>(), data.len());
-    let mut f = std::io::BufWriter::new(std::fs::File::create(path)?);
-    f.write_all(&npy_header("<f8", shape))?;
-    for v in data {
-        f.write_all(&v.to_le_bytes())?;
-    }
-    f.flush()
-}
-
-/// Read a C-order `<f8` or `<f4` array as f64: (shape, data).
-pub fn read_npy_f64(path: &Path) -> std::io::Result<(Vec<usize>, Vec<f64>)> {
-    let mut buf = Vec::new();
-    std::fs::File::open(path)?.read_to_end(&mut buf)?;
-    let bad = |m: &str| std::io::Error::new(std::io::ErrorKind::InvalidData, m.to_string());
-    if buf.len() < 10 || &buf[..6] != b"\x93NUMPY" {
-        return Err(bad("not an npy file"));
-    }
-    let (hlen, start) = if buf[6] == 1 { (u16::from_le_bytes([buf[8], buf[9]]) as usize, 10) } else { (u32::from_le_bytes([buf[8], buf[9], buf[10], buf[11]]) as usize, 12) };
-    let header = std::str::from_utf8(&buf[start..start + hlen]).map_err(|_| bad("header"))?;
-    if header.contains("'fortran_order': True") {
-        return Err(bad("fortran order"));
-    }
-    let f8 = header.contains("<f8");
-    if !f8 && !header.contains("<f4") {
-        return Err(bad("only <f8 / <f4 supported"));
-    }
-    let sh = &header[header.find('(').ok_or(bad("shape"))? + 1..header.find(')').ok_or(bad("shape"))?];
-    let shape: Vec<usize> = sh.split(',').filter(|s| !s.trim().is_empty()).map(|s| s.trim().parse().map_err(|_| bad("shape"))).collect::<Result<_, _>>()?;
-    let body = &buf[start + hlen..];
-    let data: Vec<f64> = if f8 {
-        body.chunks_exact(8).map(|c| f64::from_le_bytes(c.try_into().unwrap())).collect()
-    } else {
-        body.chunks_exact(4).map(|c| f32::from_le_bytes(c.try_into().unwrap()) as f64).collect()
-    };
-    if data.len() != shape.iter().product::<usize>() {
-        return Err(bad("size does not match shape"));
-    }
-    Ok((shape, data))
 }
 
 // ---------------------------------------------------------------------------------------------

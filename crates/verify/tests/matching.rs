@@ -151,8 +151,11 @@ fn quantisation_accuracy() {
     let q = random_unit(&mut rng, 500, 64);
     let db = perturb(&mut rng, &q, 0.6);
     report(&q, &db, "random 64-D");
-    let dir = std::path::Path::new("/work/shared/data/reference-outputs");
-    if let Ok((shape, data)) = vpr_verify::synth::read_npy_f64(&dir.join("xfeat_tokyo640x480_feats_raw.npy")) {
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data/reference-outputs");
+    // Real XFeat descriptors (the shared reference outputs; the tests read ../shared/data).
+    let real = vpr_data::npy::read::<f32>(&dir.join("xfeat_tokyo640x480_feats_raw.npy")).expect("shared reference outputs");
+    {
+        let (shape, data) = (real.0, real.1.into_iter().map(f64::from).collect::<Vec<f64>>());
         // (64, 60, 80) dense XFeat descriptors: every cell as a unit vector.
         let (c, h, w) = (shape[shape.len() - 3], shape[shape.len() - 2], shape[shape.len() - 1]);
         let mut x = Array2::from_shape_fn((h * w, c), |(i, k)| data[k * h * w + i] as f32);

@@ -14,6 +14,7 @@ use clap::Args;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
+use rayon::prelude::*;
 use vpr_backbone::{Backbone, BackboneKind, Head, SessionOptions};
 use vpr_core::memory::{human_bytes, Budget};
 use vpr_core::{ExtractConfig, LocalFeatures, Mode};
@@ -106,6 +107,10 @@ pub struct EvalArgs {
     /// Run every pipeline again even if the report folder holds its finished results.
     #[arg(long)]
     rerun: bool,
+    /// Also re-rank every pipeline's top K by geometric verification and report it beside the
+    /// first stage, e.g. `rerank(xfeat;k=100)` (options: n= features, min= inliers, px=, f, fused=).
+    #[arg(long)]
+    rerank: Option<String>,
     #[arg(long, default_value_t = 25)]
     kmeans_iters: usize,
     /// Queries shown in each qualitative grid.
@@ -397,6 +402,8 @@ pub fn run(home: &Path, a: EvalArgs) -> Result<()> {
         .map(|p| Ok((label_of(p), p.parse::<PipelineSpec>().with_context(|| format!("--pipelines: {p}"))?)))
         .collect::<Result<_>>()?;
     let memory = Budget::new(a.memory_gb.map(|g| (g * 1e9) as u64));
+    let rerank: Option<vpr_verify::RerankSpec> =
+        a.rerank.as_deref().map(|r| r.parse().map_err(|e: String| anyhow::anyhow!("--rerank: {e}"))).transpose()?;
     let (full, root, format) = load_dataset(&a)?;
     std::fs::create_dir_all(a.out.join("figures")).with_context(|| format!("{}: cannot create the report folder", a.out.display()))?;
     let cache_root = a.cache.clone().unwrap_or_else(|| a.out.parent().unwrap_or(Path::new(".")).join("cache"));
@@ -455,13 +462,25 @@ pub fn run(home: &Path, a: EvalArgs) -> Result<()> {
     // Local features, once per backbone and mode (cached on disk).
     let mut extraction = Vec::new();
     let mut features: BTreeMap<(BackboneKind, Mode), Extracted> = BTreeMap::new();
-    for &k in &kinds {
-        let own: Vec<PipelineSpec> = specs.iter().map(|(_, s)| s.for_backbone(k)).collect();
+    let mut backbones = kinds.clone();
+    if let Some(r) = &rerank {
+        if !backbones.contains(&r.backbone) {
+            backbones.push(r.backbone);
+        }
+    }
+    for &k in &backbones {
+        let own: Vec<PipelineSpec> = if kinds.contains(&k) { specs.iter().map(|(_, s)| s.for_backbone(k)).collect() } else { Vec::new() };
         for mode in [Mode::Dense, Mode::Sparse] {
-            if !own.iter().any(|s| s.layer.mode() == mode) {
+            let for_rerank = rerank.as_ref().filter(|r| r.backbone == k && r.mode() == mode);
+            if !own.iter().any(|s| s.layer.mode() == mode) && for_rerank.is_none() {
                 continue;
             }
-            let top_k = methods::extraction_for(&own, mode);
+            let mut top_k = methods::extraction_for(&own, mode);
+            if let (Some(r), false) = (for_rerank, own.iter().any(|s| s.layer.mode() == mode)) {
+                top_k = Some(r.features);
+            } else if let (Some(r), Some(t)) = (for_rerank, top_k) {
+                top_k = Some(t.max(r.features));
+            }
             let ex = extract_cached(home, k, mode, top_k, &images, &cache_root, &a)?;
             eprintln!(
                 "{} {}: {} images, {} extracted, {} from cache, {} failed, {:.1} features/image, {:.1} s{}",
@@ -533,6 +552,34 @@ pub fn run(home: &Path, a: EvalArgs) -> Result<()> {
     let db_images: Vec<usize> = sub.db_map.iter().map(|&i| item_image[i]).collect();
     let q_images: Vec<usize> = sub.query_map.iter().map(|&q| item_image[n_db + q]).collect();
 
+    // Re-ranking: every database image's local features once, compact (8-bit), for all methods.
+    let rerank_db: Option<(vpr_verify::RerankSpec, &Extracted, Vec<vpr_verify::CandidateFeatures>)> = match &rerank {
+        None => None,
+        Some(r) => {
+            let ex = &features[&(r.backbone, r.mode())];
+            let need = (db_images.len() * r.features * (64 + 4 + 8 + 4)) as u64;
+            memory
+                .check(&format!("re-ranking features of {} database images", db_images.len()), need, "lower n= in --rerank or evaluate a subset (--stride)")
+                .map_err(anyhow::Error::msg)?;
+            let bar = progress(db_images.len(), &format!("{} features for re-ranking", r.backbone));
+            let cands: Vec<vpr_verify::CandidateFeatures> = db_images
+                .par_iter()
+                .map(|&img| {
+                    let f = rerank_features(ex.features(img).with_context(|| image_paths[img].display().to_string())?, r);
+                    bar.inc(1);
+                    Ok(vpr_eval::rerank::candidate(&f))
+                })
+                .collect::<Result<_>>()?;
+            bar.finish_and_clear();
+            let bytes: usize = cands.iter().map(vpr_eval::rerank::candidate_bytes).sum();
+            notes.push(format!(
+                "re-ranking {r}: {} stored local features per database image on average, {} bytes per image (8-bit descriptors, f32 keypoints)",
+                cands.iter().map(|c| c.kp.nrows()).sum::<usize>() / cands.len().max(1),
+                bytes / cands.len().max(1)
+            ));
+            Some((r.clone(), ex, cands))
+        }
+    };
     let mut methods_out: Vec<MethodReport> = Vec::new();
     let mut failed: Vec<FailedMethod> = Vec::new();
     let mut rankings: Vec<Vec<Vec<(usize, f32)>>> = Vec::new();
@@ -546,7 +593,8 @@ pub fn run(home: &Path, a: EvalArgs) -> Result<()> {
             memory,
             ..Default::default()
         },
-        top_n: a.top_n,
+        // Re-ranking needs the first stage's top K.
+        top_n: a.top_n.max(rerank.as_ref().map_or(0, |r| r.k)),
         factory: a.index_factory.clone(),
         batch: 256,
     };
@@ -585,104 +633,134 @@ pub fn run(home: &Path, a: EvalArgs) -> Result<()> {
                 &fingerprint,
                 &a.seed.to_string(),
                 &a.index_factory,
-                &a.top_n.to_string(),
+                &run_cfg.top_n.to_string(),
                 &a.train_images.to_string(),
                 &a.codebook_samples.to_string(),
                 &a.kmeans_iters.to_string(),
                 env!("CARGO_PKG_VERSION"),
             ]);
             // A finished method with the same inputs: reload its ranking, score it again.
-            if !a.rerun {
-                if let Some(rec) = resume::load(&mdir, &key) {
-                    match resume::load_ranking(&mdir, sds.queries.len(), sds.db.len()) {
-                        Ok(ranking) => {
-                            let scores = report::score(sds, &truth_lists, &ranking, &score_cfg)?;
-                            eprintln!("{} {label}: finished in an earlier run ({}), reloaded", k.name(), mdir.display());
-                            print_row(k, label, &scores.main, rec.descriptor_dim, rec.train_seconds + rec.describe_seconds + rec.search_seconds);
-                            methods_out.push(MethodReport {
-                                backbone: rec.backbone,
-                                pipeline: rec.pipeline,
-                                label: rec.label,
-                                dir: rec.dir,
-                                descriptor_dim: rec.descriptor_dim,
-                                train_seconds: rec.train_seconds,
-                                describe_seconds: rec.describe_seconds,
-                                search_seconds: rec.search_seconds,
-                                notes: rec.notes,
-                                scores,
-                            });
-                            rankings.push(ranking);
+            let reloaded = if a.rerun { None } else { reload(&mdir, &key, sds, &truth_lists, &score_cfg, k, label)? };
+            let first_dim;
+            match reloaded {
+                Some((report, ranking)) => {
+                    first_dim = report.descriptor_dim;
+                    methods_out.push(report);
+                    rankings.push(ranking);
+                }
+                None => {
+                    let db_src = CacheSource { ex, images: db_images.clone(), paths: &image_paths };
+                    let q_src = CacheSource { ex, images: q_images.clone(), paths: &image_paths };
+                    let bar = progress(0, &format!("{} {label}", k.name()));
+                    let on = |s: Stage| match s {
+                        Stage::Training(TrainEvent::Stage { name, items }) => {
+                            bar.set_length(items);
+                            bar.set_message(name.to_string());
+                        }
+                        Stage::Training(TrainEvent::Advance(n)) => bar.inc(n as u64),
+                        Stage::Describing { set, total } => {
+                            bar.set_length(total);
+                            bar.set_message(format!("describing the {set}"));
+                        }
+                        Stage::Described(n) => bar.inc(n as u64),
+                        Stage::Searching => bar.set_message("searching"),
+                    };
+                    let queries: Option<&dyn FeatureSource> = if sds.leave_one_out { None } else { Some(&q_src) };
+                    let out = methods::run(&spec, &db_src, queries, &ex.weights_sha256, &run_cfg, truth_lists.excluded.as_deref(), &on);
+                    bar.finish_and_clear();
+                    let out = match out {
+                        Ok(o) => o,
+                        Err(e) => {
+                            eprintln!("{} {label}: failed: {e:#}", k.name());
+                            failed.push(FailedMethod { backbone: k.name().into(), pipeline: spec.to_string(), error: format!("{e:#}") });
+                            report::write_json(&a.out, &partial(&methods_out, &failed, &notes))?;
                             continue;
                         }
-                        Err(e) => eprintln!("{} {label}: earlier results unreadable ({e:#}); running again", k.name()),
+                    };
+                    let scores = report::score(sds, &truth_lists, &out.ranking, &score_cfg)?;
+                    let t = &out.model.training;
+                    let mut mnotes = Vec::new();
+                    if t.reduction_dim_used < t.reduction_dim_requested {
+                        mnotes.push(format!("PCA to {} requested, {} training vectors allow {}", t.reduction_dim_requested, t.reduction_samples, t.reduction_dim_used));
+                    }
+                    if t.images_used < t.images_listed {
+                        mnotes.push(format!("trained on a seeded sample of {} of the {} database images", t.images_used, t.images_listed));
+                    }
+                    files::write_method(&mdir, sds, &out.ranking, &scores.positives, Some((&out.db, out.queries.as_ref())))?;
+                    let rec = MethodRecord {
+                        key: key.clone(),
+                        backbone: k.name().into(),
+                        pipeline: spec.to_string(),
+                        label: label.clone(),
+                        dir: dir.clone(),
+                        descriptor_dim: out.model.output_dim,
+                        train_seconds: out.train_seconds,
+                        describe_seconds: out.describe_seconds,
+                        search_seconds: out.search_seconds,
+                        notes: mnotes,
+                    };
+                    resume::save(&mdir, &rec)?;
+                    print_row(k, label, &scores.main, rec.descriptor_dim, rec.train_seconds + rec.describe_seconds + rec.search_seconds);
+                    first_dim = rec.descriptor_dim;
+                    methods_out.push(report_of(rec, scores));
+                    rankings.push(out.ranking);
+                }
+            }
+            if let Some((rs, rex, cands)) = &rerank_db {
+                let rlabel = format!("{label} + {rs}");
+                let rdir = format!("{dir}__rerank");
+                let rdir_path = a.out.join(&rdir);
+                let rkey = resume::method_key(&[&key, &rs.to_string()]);
+                match if a.rerun { None } else { reload(&rdir_path, &rkey, sds, &truth_lists, &score_cfg, k, &rlabel)? } {
+                    Some((report, ranking)) => {
+                        methods_out.push(report);
+                        rankings.push(ranking);
+                    }
+                    None => {
+                        let first = rankings.last().expect("the first stage was pushed").clone();
+                        let bar = progress(first.len(), &format!("{} {rlabel}", k.name()));
+                        let qf = |q: usize| -> Result<LocalFeatures> {
+                            let img = if sds.leave_one_out { db_images[q] } else { q_images[q] };
+                            Ok(rerank_features(rex.features(img).with_context(|| image_paths[img].display().to_string())?, rs))
+                        };
+                        let t = Instant::now();
+                        let rr = vpr_eval::rerank::rerank_all(&first, &qf, cands, rs, a.seed, &|n| bar.inc(n as u64));
+                        bar.finish_and_clear();
+                        match rr {
+                            Err(e) => {
+                                eprintln!("{} {rlabel}: failed: {e:#}", k.name());
+                                failed.push(FailedMethod { backbone: k.name().into(), pipeline: format!("{spec} + {rs}"), error: format!("{e:#}") });
+                            }
+                            Ok(rr) => {
+                                let scores = report::score(sds, &truth_lists, &rr.ranking, &score_cfg)?;
+                                files::write_method(&rdir_path, sds, &rr.ranking, &scores.positives, None)?;
+                                let rec = MethodRecord {
+                                    key: rkey,
+                                    backbone: k.name().into(),
+                                    pipeline: format!("{spec} + {rs}"),
+                                    label: rlabel.clone(),
+                                    dir: rdir,
+                                    descriptor_dim: first_dim,
+                                    train_seconds: 0.0,
+                                    describe_seconds: 0.0,
+                                    search_seconds: t.elapsed().as_secs_f64(),
+                                    notes: vec![format!(
+                                        "re-ranking {rs}: {:.1} ms per query on {} threads ({:.0} % of the checked candidates verified); train/describe times are the first stage's",
+                                        rr.ms_per_query,
+                                        rayon::current_num_threads(),
+                                        100.0 * rr.verified_share
+                                    )],
+                                };
+                                resume::save(&rdir_path, &rec)?;
+                                print_row(k, &rlabel, &scores.main, first_dim, rec.search_seconds);
+                                eprintln!("  re-ranking: {:.1} ms per query", rr.ms_per_query);
+                                methods_out.push(report_of(rec, scores));
+                                rankings.push(rr.ranking);
+                            }
+                        }
                     }
                 }
             }
-            let db_src = CacheSource { ex, images: db_images.clone(), paths: &image_paths };
-            let q_src = CacheSource { ex, images: q_images.clone(), paths: &image_paths };
-            let bar = progress(0, &format!("{} {label}", k.name()));
-            let on = |s: Stage| match s {
-                Stage::Training(TrainEvent::Stage { name, items }) => {
-                    bar.set_length(items);
-                    bar.set_message(name.to_string());
-                }
-                Stage::Training(TrainEvent::Advance(n)) => bar.inc(n as u64),
-                Stage::Describing { set, total } => {
-                    bar.set_length(total);
-                    bar.set_message(format!("describing the {set}"));
-                }
-                Stage::Described(n) => bar.inc(n as u64),
-                Stage::Searching => bar.set_message("searching"),
-            };
-            let queries: Option<&dyn FeatureSource> = if sds.leave_one_out { None } else { Some(&q_src) };
-            let out = methods::run(&spec, &db_src, queries, &ex.weights_sha256, &run_cfg, truth_lists.excluded.as_deref(), &on);
-            bar.finish_and_clear();
-            let out = match out {
-                Ok(o) => o,
-                Err(e) => {
-                    eprintln!("{} {label}: failed: {e:#}", k.name());
-                    failed.push(FailedMethod { backbone: k.name().into(), pipeline: spec.to_string(), error: format!("{e:#}") });
-                    report::write_json(&a.out, &partial(&methods_out, &failed, &notes))?;
-                    continue;
-                }
-            };
-            let scores = report::score(sds, &truth_lists, &out.ranking, &score_cfg)?;
-            let t = &out.model.training;
-            let mut mnotes = Vec::new();
-            if t.reduction_dim_used < t.reduction_dim_requested {
-                mnotes.push(format!("PCA to {} requested, {} training vectors allow {}", t.reduction_dim_requested, t.reduction_samples, t.reduction_dim_used));
-            }
-            if t.images_used < t.images_listed {
-                mnotes.push(format!("trained on a seeded sample of {} of the {} database images", t.images_used, t.images_listed));
-            }
-            files::write_method(&mdir, sds, &out.ranking, &scores.positives, &out.db, out.queries.as_ref())?;
-            let rec = MethodRecord {
-                key,
-                backbone: k.name().into(),
-                pipeline: spec.to_string(),
-                label: label.clone(),
-                dir: dir.clone(),
-                descriptor_dim: out.model.output_dim,
-                train_seconds: out.train_seconds,
-                describe_seconds: out.describe_seconds,
-                search_seconds: out.search_seconds,
-                notes: mnotes.clone(),
-            };
-            resume::save(&mdir, &rec)?;
-            print_row(k, label, &scores.main, out.model.output_dim, out.train_seconds + out.describe_seconds + out.search_seconds);
-            methods_out.push(MethodReport {
-                backbone: k.name().into(),
-                pipeline: spec.to_string(),
-                label: label.clone(),
-                dir,
-                descriptor_dim: out.model.output_dim,
-                train_seconds: out.train_seconds,
-                describe_seconds: out.describe_seconds,
-                search_seconds: out.search_seconds,
-                notes: mnotes,
-                scores,
-            });
-            rankings.push(out.ranking);
             // What finished so far is on disk before the next pipeline starts.
             report::write_json(&a.out, &partial(&methods_out, &failed, &notes))?;
             if let Some(peak) = vpr_core::memory::peak_resident_bytes() {
@@ -728,6 +806,54 @@ pub fn run(home: &Path, a: EvalArgs) -> Result<()> {
         bail!("every method failed");
     }
     Ok(())
+}
+
+/// A method's report from its record.
+fn report_of(rec: MethodRecord, scores: report::Scores) -> MethodReport {
+    MethodReport {
+        backbone: rec.backbone,
+        pipeline: rec.pipeline,
+        label: rec.label,
+        dir: rec.dir,
+        descriptor_dim: rec.descriptor_dim,
+        train_seconds: rec.train_seconds,
+        describe_seconds: rec.describe_seconds,
+        search_seconds: rec.search_seconds,
+        notes: rec.notes,
+        scores,
+    }
+}
+
+/// A finished method's report and ranking from an earlier run with the same key, scored again.
+fn reload(
+    dir: &Path,
+    key: &str,
+    sds: &Dataset,
+    truth: &report::Truth,
+    cfg: &report::ScoreConfig,
+    k: BackboneKind,
+    label: &str,
+) -> Result<Option<(MethodReport, Vec<Vec<(usize, f32)>>)>> {
+    let Some(rec) = resume::load(dir, key) else { return Ok(None) };
+    match resume::load_ranking(dir, sds.queries.len(), sds.db.len()) {
+        Ok(ranking) => {
+            let scores = report::score(sds, truth, &ranking, cfg)?;
+            eprintln!("{} {label}: finished in an earlier run ({}), reloaded", k.name(), dir.display());
+            print_row(k, label, &scores.main, rec.descriptor_dim, rec.train_seconds + rec.describe_seconds + rec.search_seconds);
+            Ok(Some((report_of(rec, scores), ranking)))
+        }
+        Err(e) => {
+            eprintln!("{} {label}: earlier results unreadable ({e:#}); running again", k.name());
+            Ok(None)
+        }
+    }
+}
+
+/// The features re-ranking matches: the first `n` (they are score-sorted), unit rows.
+fn rerank_features(f: LocalFeatures, r: &vpr_verify::RerankSpec) -> LocalFeatures {
+    let mut g = f.prefix(r.features);
+    vpr_core::l2_normalize_rows(&mut g.desc);
+    g
 }
 
 fn print_row(k: BackboneKind, label: &str, e: &report::Entry, dim: usize, seconds: f64) {

@@ -206,3 +206,43 @@ fn leave_one_out_and_finished_pipelines_survive_a_later_failure() {
     let r2: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("report.json")).unwrap()).unwrap();
     assert_eq!(r2["methods"][0]["scores"]["main"], r["methods"][0]["scores"]["main"]);
 }
+
+/// `--rerank`: every pipeline also appears re-ranked by geometric verification of its top K
+/// (XFeat keypoints), beside its first stage; the re-ranked list holds the same images in its
+/// first K places, only re-ordered, and a rerun reloads both.
+#[test]
+fn rerank_rows_beside_the_first_stage() {
+    let d = tempfile::tempdir().unwrap();
+    let out = d.path().join("r");
+    let g = shared("gardens-point-mini");
+    let run = || {
+        vpr(&[
+            "eval", "--dataset", g.to_str().unwrap(), "--out", out.to_str().unwrap(), "--pipelines", "spoc",
+            "--rerank", "rerank(xfeat;k=6;n=512;min=8)", "--grid-queries", "2",
+        ])
+    };
+    let o = run();
+    let log = text(&o);
+    assert!(o.status.success(), "{log}");
+    let r: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("report.json")).unwrap()).unwrap();
+    let m = r["methods"].as_array().unwrap();
+    assert_eq!(m.len(), 2, "{}", r["failed_methods"]);
+    assert_eq!(m[1]["label"].as_str(), Some("spoc + rerank(xfeat;k=6;n=512;min=8)"));
+    assert!(m[1]["notes"][0].as_str().unwrap().contains("ms per query"), "{}", m[1]["notes"]);
+    let ids = |dir: &str| vpr_data::npy::read::<i64>(&out.join(dir).join("ranking.npy")).unwrap();
+    let (s1, a) = ids(m[0]["dir"].as_str().unwrap());
+    let (s2, b) = ids(m[1]["dir"].as_str().unwrap());
+    assert_eq!(s1, s2);
+    let n = s1[1];
+    for q in 0..s1[0] {
+        let mut x: Vec<i64> = a[q * n..q * n + 6].to_vec();
+        let mut y: Vec<i64> = b[q * n..q * n + 6].to_vec();
+        x.sort();
+        y.sort();
+        assert_eq!(x, y, "query {q}: the top 6 are re-ordered, not replaced");
+        assert_eq!(a[q * n + 6..(q + 1) * n], b[q * n + 6..(q + 1) * n], "beyond K the first-stage order stays");
+    }
+    let o = run();
+    let log = text(&o);
+    assert!(o.status.success() && log.matches("finished in an earlier run").count() == 2, "{log}");
+}

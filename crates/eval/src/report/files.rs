@@ -23,8 +23,7 @@ pub fn write_method(
     ds: &Dataset,
     ranking: &[Vec<(usize, f32)>],
     positives: &[Vec<usize>],
-    db_desc: &Array2<f32>,
-    q_desc: Option<&Array2<f32>>,
+    descriptors: Option<(&Array2<f32>, Option<&Array2<f32>>)>,
 ) -> std::io::Result<()> {
     std::fs::create_dir_all(dir)?;
     let mut csv = String::from("query,rank,db_image,score,distance,correct\n");
@@ -61,6 +60,8 @@ pub fn write_method(
         let a = a.as_standard_layout();
         vpr_data::npy::write(&dir.join(name), &[a.nrows(), a.ncols()], a.as_slice().expect("standard layout"))
     };
+    // A re-ranked method has no descriptors of its own (they are its first stage's).
+    let Some((db_desc, q_desc)) = descriptors else { return Ok(()) };
     write("db_descriptors.npy", db_desc)?;
     // Leave-one-out queries are the database images: their descriptors are db_descriptors.npy.
     match q_desc {
