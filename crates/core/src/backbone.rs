@@ -92,6 +92,16 @@ impl BackboneKind {
         }
     }
 
+    /// Channels of the local descriptors of `layer` (the dimension before any local PCA).
+    pub fn channels(self, layer: Layer) -> Option<usize> {
+        match (self, layer) {
+            (BackboneKind::EffnetLite0, Layer::S16) => Some(112),
+            (BackboneKind::EffnetLite2, Layer::S16) => Some(120),
+            (BackboneKind::Xfeat, Layer::Keypoints | Layer::S8) => Some(64),
+            _ => None,
+        }
+    }
+
     /// An error message unless this backbone has `layer`.
     pub fn check_layer(self, layer: Layer) -> Result<(), String> {
         if self.layers().contains(&layer) {

@@ -9,6 +9,7 @@
 //! is better); missing results have id `-1`.
 
 pub mod factory;
+pub mod features;
 pub mod flat;
 pub mod index;
 pub mod ivf;
@@ -20,7 +21,8 @@ pub mod topk;
 
 pub use factory::IndexSpec;
 pub use index::{Index, SearchParams};
-pub use store::{IndexReader, IndexWriter, ModelRecord};
+pub use features::{FeaturesRef, StoredFeatures};
+pub use store::{IndexReader, IndexWriter, LocalFeaturesMeta, ModelRecord};
 pub use vpr_core::{Hit, ItemId, Place};
 
 use serde::{Deserialize, Serialize};

@@ -12,6 +12,7 @@
 //! dir/meta.json             factory, metric, dim, model record, segments, trained index
 //! dir/seg-000001.vec        vectors (f32, or f16 for FlatF16), count x dim
 //! dir/seg-000001.items      JSON array of Place (id, path, position, heading), count
+//! dir/seg-000001.lf         local features per item, for re-ranking (when the index keeps them)
 //! dir/index-000004.idx      a trained, serialised Index covering the first `covers` items
 //! ```
 //!
@@ -19,6 +20,7 @@
 //! commit costs O(batch) rather than rewriting every item ever added.
 
 use crate::factory::{Codec, IndexSpec};
+use crate::features::{FeatureFile, FeaturesRef, StoredFeatures, KIND_FEATURES};
 use crate::index::Index;
 use crate::segfile::{self, SegFile};
 use crate::Metric;
@@ -88,6 +90,17 @@ pub struct SegmentMeta {
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub ids: Option<FileRef>,
     pub items: FileRef,
+    /// Per-item local features (`crate::features`), when the index keeps them.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub features: Option<FileRef>,
+}
+
+/// What the index's stored local features are: how they were made (a re-ranking name such as
+/// `rerank(xfeat;k=100)`, recorded by whoever builds the index) and their descriptor dimension.
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct LocalFeaturesMeta {
+    pub spec: String,
+    pub dim: usize,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -113,6 +126,10 @@ pub struct Meta {
     pub trained: Option<TrainedMeta>,
     /// Next number for a new file name (never reused, so a leftover cannot be mistaken).
     pub next_file: u64,
+    /// The local features every item carries (None: the index stores none and cannot
+    /// re-rank).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub local_features: Option<LocalFeaturesMeta>,
 }
 
 impl Meta {
@@ -126,7 +143,7 @@ impl Meta {
 
     fn referenced(&self) -> HashSet<String> {
         let mut s: HashSet<String> =
-            self.segments.iter().flat_map(|g| [Some(&g.vectors), g.ids.as_ref(), Some(&g.items)]).flatten().map(|f| f.file.clone()).collect();
+            self.segments.iter().flat_map(|g| [Some(&g.vectors), g.ids.as_ref(), Some(&g.items), g.features.as_ref()]).flatten().map(|f| f.file.clone()).collect();
         if let Some(t) = &self.trained {
             s.insert(t.file.file.clone());
         }
@@ -214,6 +231,18 @@ impl IndexWriter {
     /// Opens the directory, creating an empty index if it has no `meta.json`. An existing index
     /// must agree on factory, metric, dimension and model sha256 (resuming a build).
     pub fn open_or_create(dir: &Path, factory: &str, metric: Metric, dim: usize, model: ModelRecord) -> Result<IndexWriter> {
+        Self::open_or_create_with(dir, factory, metric, dim, model, None)
+    }
+
+    /// [`IndexWriter::open_or_create`] for an index whose items carry local features.
+    pub fn open_or_create_with(
+        dir: &Path,
+        factory: &str,
+        metric: Metric,
+        dim: usize,
+        model: ModelRecord,
+        local_features: Option<LocalFeaturesMeta>,
+    ) -> Result<IndexWriter> {
         let spec: IndexSpec = factory.parse()?;
         spec.check_dim(dim)?;
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
@@ -228,6 +257,15 @@ impl IndexWriter {
             ensure!(m.metric == metric, "{}: index metric is {}, not {metric}", mp.display(), m.metric);
             ensure!(m.dim == dim, "{}: index dimension is {}, not {dim}", mp.display(), m.dim);
             ensure!(m.model.sha256 == model.sha256, "{}: index was built with model {}, not {}", mp.display(), m.model.sha256, model.sha256);
+            if let Some(lf) = &local_features {
+                ensure!(
+                    m.local_features.as_ref() == Some(lf),
+                    "{}: the index stores local features {:?}, not {} (build a new index to change them)",
+                    mp.display(),
+                    m.local_features.as_ref().map(|l| l.spec.as_str()).unwrap_or("none"),
+                    lf.spec
+                );
+            }
             return Ok(w);
         }
         let meta = Meta {
@@ -241,6 +279,7 @@ impl IndexWriter {
             segments: Vec::new(),
             trained: None,
             next_file: 1,
+            local_features,
         };
         write_meta(dir, &meta)?;
         IndexWriter::open_locked(dir, lock)
@@ -289,7 +328,19 @@ impl IndexWriter {
 
     /// Writes one segment with the not-yet-committed items of the batch and commits it.
     pub fn add(&mut self, vectors: ArrayView2<f32>, items: &[Place]) -> Result<AddReport> {
+        self.add_with(vectors, items, None)
+    }
+
+    /// [`IndexWriter::add`] with each item's local features (required when the index keeps
+    /// them, refused when it does not).
+    pub fn add_with(&mut self, vectors: ArrayView2<f32>, items: &[Place], features: Option<&[StoredFeatures]>) -> Result<AddReport> {
         ensure!(vectors.nrows() == items.len(), "{} vectors but {} item records", vectors.nrows(), items.len());
+        match (&self.meta.local_features, features) {
+            (Some(_), Some(f)) => ensure!(f.len() == items.len(), "{} feature sets for {} items", f.len(), items.len()),
+            (Some(lf), None) => bail!("this index stores local features ({}) with every item; add them", lf.spec),
+            (None, Some(_)) => bail!("this index stores no local features; build it with them to keep them"),
+            (None, None) => {}
+        }
         ensure!(vectors.ncols() == self.meta.dim, "{}-dimensional vectors for a {}-dimensional index", vectors.ncols(), self.meta.dim);
         let mut keep = Vec::new();
         let (mut seen_ids, mut seen_paths) = (HashSet::new(), HashSet::new());
@@ -324,8 +375,15 @@ impl IndexWriter {
         };
         let metas: Vec<&Place> = keep.iter().map(|&i| &items[i]).collect();
         let items_ref = write("items", KIND_ITEMS, 0, &serde_json::to_vec(&metas)?)?;
+        let features_ref = match (&self.meta.local_features, features) {
+            (Some(lf), Some(f)) => {
+                let chosen: Vec<&StoredFeatures> = keep.iter().map(|&i| &f[i]).collect();
+                Some(write("lf", KIND_FEATURES, lf.dim as u32, &crate::features::encode(&chosen, lf.dim)?)?)
+            }
+            _ => None,
+        };
         let mut next = self.meta.clone();
-        next.segments.push(SegmentMeta { name, count, first, vectors: vec_ref, ids: None, items: items_ref });
+        next.segments.push(SegmentMeta { name, count, first, vectors: vec_ref, ids: None, items: items_ref, features: features_ref });
         next.next_file += 1;
         next.format_version = META_VERSION;
         write_meta(&self.dir, &next)?;
@@ -388,15 +446,33 @@ impl IndexWriter {
         let h = segfile::write(&self.dir.join(&ifile), KIND_ITEMS, 0, count, &serde_json::to_vec(&items)?)?;
         let items_ref = FileRef { file: ifile, bytes: segfile::HEADER_LEN as u64 + h.payload_len, crc32: h.crc32 };
         drop(vecs);
+        let features = match &self.meta.local_features {
+            None => None,
+            Some(lf) => {
+                // Sections are concatenated file by file; only the offsets are rebased.
+                let files: Vec<FeatureFile> = olds
+                    .iter()
+                    .map(|s| {
+                        let r = s.features.as_ref().context("a segment without its local features")?;
+                        FeatureFile::new(Arc::new(open_ref(&self.dir, r, KIND_FEATURES)?))
+                    })
+                    .collect::<Result<_>>()?;
+                let chunk: Vec<StoredFeatures> = files.iter().flat_map(|f| (0..f.len()).filter_map(|i| f.get(i).map(|r| r.to_owned()))).collect();
+                let refs: Vec<&StoredFeatures> = chunk.iter().collect();
+                let ffile = format!("{name}.lf");
+                let h = segfile::write(&self.dir.join(&ffile), KIND_FEATURES, lf.dim as u32, count, &crate::features::encode(&refs, lf.dim)?)?;
+                Some(FileRef { file: ffile, bytes: segfile::HEADER_LEN as u64 + h.payload_len, crc32: h.crc32 })
+            }
+        };
         let mut next = self.meta.clone();
-        let merged = SegmentMeta { name, count, first: olds[0].first, vectors, ids: None, items: items_ref };
+        let merged = SegmentMeta { name, count, first: olds[0].first, vectors, ids: None, items: items_ref, features };
         next.segments.splice(range, [merged]);
         next.next_file += 1;
         next.format_version = META_VERSION;
         write_meta(&self.dir, &next)?;
         self.meta = next;
         for s in &olds {
-            for f in [Some(&s.vectors), s.ids.as_ref(), Some(&s.items)].into_iter().flatten() {
+            for f in [Some(&s.vectors), s.ids.as_ref(), Some(&s.items), s.features.as_ref()].into_iter().flatten() {
                 // Unreferenced since the commit; a failure only leaves a file the next open removes.
                 let _ = std::fs::remove_file(self.dir.join(&f.file));
             }
@@ -431,6 +507,8 @@ pub struct IndexReader {
     dir: PathBuf,
     meta: Meta,
     segments: Vec<Arc<SegFile>>,
+    /// Per segment, its local features (when the index keeps them).
+    features: Vec<Option<FeatureFile>>,
     items: Vec<Place>,
 }
 
@@ -440,6 +518,7 @@ impl IndexReader {
         let meta = read_meta(dir)?;
         let vkind = meta.storage.kind();
         let mut segments = Vec::new();
+        let mut features = Vec::new();
         let mut items = Vec::new();
         let mut expect_first = 0;
         for s in &meta.segments {
@@ -455,8 +534,17 @@ impl IndexReader {
             items.extend(metas);
             expect_first += s.count;
             segments.push(Arc::new(v));
+            features.push(match (&meta.local_features, &s.features) {
+                (Some(lf), Some(r)) => {
+                    let f = FeatureFile::new(Arc::new(open_ref(dir, r, KIND_FEATURES)?))?;
+                    ensure!(f.len() as u64 == s.count && f.dim() == lf.dim, "{}: feature file of {} items of dimension {}, expected {} of {}", dir.join(&r.file).display(), f.len(), f.dim(), s.count, lf.dim);
+                    Some(f)
+                }
+                (Some(_), None) => bail!("{}: segment {} lacks the local features the index keeps", dir.join(META_FILE).display(), s.name),
+                (None, _) => None,
+            });
         }
-        Ok(IndexReader { dir: dir.to_path_buf(), meta, segments, items })
+        Ok(IndexReader { dir: dir.to_path_buf(), meta, segments, features, items })
     }
 
     pub fn meta(&self) -> &Meta {
@@ -474,6 +562,13 @@ impl IndexReader {
     /// Item metadata, indexed by ordinal id (the ids [`Index::search`] returns).
     pub fn items(&self) -> &[Place] {
         &self.items
+    }
+
+    /// Item `ordinal`'s stored local features (None when the index keeps none).
+    pub fn local_features(&self, ordinal: usize) -> Option<FeaturesRef<'_>> {
+        let s = self.meta.segments.partition_point(|s| s.first + s.count <= ordinal as u64);
+        let seg = self.meta.segments.get(s)?;
+        self.features.get(s)?.as_ref()?.get(ordinal - seg.first as usize)
     }
 
     /// All committed vectors as one n x dim f32 matrix.
@@ -653,6 +748,46 @@ mod tests {
         let names: std::collections::HashSet<String> =
             std::fs::read_dir(dir2.path()).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).collect();
         assert_eq!(names.len(), 2 * 10 + 2, "the merge's unreferenced files were removed: {names:?}");
+    }
+
+    /// An index that keeps local features: every item's come back by ordinal after reopening and
+    /// after merges; adding without them (or to an index that keeps none) is refused.
+    #[test]
+    fn local_features_are_kept_per_item_and_survive_merges() {
+        let dir = tempfile::tempdir().unwrap();
+        let d = 4;
+        let lf = LocalFeaturesMeta { spec: "rerank(xfeat;k=100)".into(), dim: 3 };
+        let feat = |i: usize| StoredFeatures {
+            xy: (0..2 * (i % 4)).map(|t| (i * 10 + t) as f32).collect(),
+            scales: (0..i % 4).map(|t| 0.5 + t as f32).collect(),
+            codes: (0..3 * (i % 4)).map(|t| ((i + t) % 100) as i8).collect(),
+        };
+        let mut w = IndexWriter::open_or_create_with(dir.path(), "Flat", Metric::L2, d, model(), Some(lf.clone())).unwrap();
+        let (v, m) = batch(0, 3, d);
+        assert!(w.add(v.view(), &m).unwrap_err().to_string().contains("stores local features"));
+        for b in 0..40 {
+            let (v, m) = batch(b * 3, 3, d);
+            let f: Vec<StoredFeatures> = (b * 3..b * 3 + 3).map(feat).collect();
+            w.add_with(v.view(), &m, Some(&f)).unwrap();
+        }
+        assert!(w.meta().segments.len() <= MAX_SEGMENTS);
+        let r = IndexReader::open(dir.path()).unwrap();
+        for i in 0..120 {
+            assert_eq!(r.local_features(i).unwrap().to_owned(), feat(i), "item {i}");
+        }
+        assert!(r.local_features(120).is_none());
+        w.compact().unwrap();
+        let r = IndexReader::open(dir.path()).unwrap();
+        assert_eq!(r.local_features(77).unwrap().to_owned(), feat(77));
+        drop(w);
+        let other = LocalFeaturesMeta { spec: "rerank(xfeat;k=100;n=2048)".into(), dim: 3 };
+        assert!(IndexWriter::open_or_create_with(dir.path(), "Flat", Metric::L2, d, model(), Some(other)).is_err());
+        let plain = tempfile::tempdir().unwrap();
+        let mut w = IndexWriter::open_or_create(plain.path(), "Flat", Metric::L2, d, model()).unwrap();
+        let (v, m) = batch(0, 1, d);
+        assert!(w.add_with(v.view(), &m, Some(&[feat(1)])).unwrap_err().to_string().contains("stores no local features"));
+        w.add(v.view(), &m).unwrap();
+        assert!(IndexReader::open(plain.path()).unwrap().local_features(0).is_none());
     }
 
     #[test]

@@ -13,7 +13,8 @@ use ndarray::Array2;
 use std::path::{Path, PathBuf};
 use vpr_backbone::{pipeline::extract_images, Backbone, Head, SessionOptions};
 use vpr_core::{LocalFeatures, Place};
-use vpr_index::{IndexSpec, IndexWriter, Metric};
+use vpr_index::{IndexSpec, IndexWriter, LocalFeaturesMeta, Metric, StoredFeatures};
+use vpr_verify::RerankSpec;
 
 #[derive(Clone, Debug)]
 pub struct BuildOptions {
@@ -30,11 +31,14 @@ pub struct BuildOptions {
     pub train: bool,
     /// Train again even if the index already has a trained structure.
     pub retrain: bool,
+    /// Keep every image's local features for this re-ranking (a new index only; an existing
+    /// index keeps what it was built with).
+    pub local_features: Option<RerankSpec>,
 }
 
 impl Default for BuildOptions {
     fn default() -> Self {
-        BuildOptions { factory: "Flat".into(), commit_every: 256, batch: 8, threads: 2, seed: 1, train: true, retrain: false }
+        BuildOptions { factory: "Flat".into(), commit_every: 256, batch: 8, threads: 2, seed: 1, train: true, retrain: false, local_features: None }
     }
 }
 
@@ -105,9 +109,26 @@ pub fn add_images(
         let (parsed, bytes) = artefact::read_model(m)?;
         let rec = artefact::record(&parsed, &bytes);
         artefact::install(dir, &bytes)?;
-        let w = IndexWriter::open_or_create(dir, &opts.factory, Metric::InnerProduct, parsed.header.output_dim, rec)?;
+        let lf = match &opts.local_features {
+            None => None,
+            Some(r) => {
+                let dim = r.backbone.channels(r.layer()).with_context(|| format!("{r}: no local descriptors"))?;
+                Some(LocalFeaturesMeta { spec: r.to_string(), dim })
+            }
+        };
+        let w = IndexWriter::open_or_create_with(dir, &opts.factory, Metric::InnerProduct, parsed.header.output_dim, rec, lf)?;
         (w, parsed)
     };
+    // The local features this index keeps, by its own record.
+    let keep: Option<RerankSpec> = match &writer.meta().local_features {
+        None => None,
+        Some(lf) => Some(lf.spec.parse().map_err(|e: String| anyhow::anyhow!("{}: {e}", meta_path.display()))?),
+    };
+    if let (Some(want), Some(have)) = (&opts.local_features, &keep) {
+        if want.backbone != have.backbone || want.features != have.features {
+            bail!("{}: the index keeps the local features of {have}, not {want}; build a new index to change them", dir.display());
+        }
+    }
     let factory = writer.meta().factory.clone();
 
     let mut report = BuildReport { total: images.len(), ..Default::default() };
@@ -130,6 +151,11 @@ pub fn add_images(
         model.check_backbone(kind, &net.weights_sha256).with_context(|| artefact::model_path(dir).display().to_string())?;
         let cfg = model.extract_config();
         let limits = vpr_data::ImageLimits::default();
+        // The re-ranking features come from their own network (XFeat), when the index keeps them.
+        let mut lf_net = match &keep {
+            Some(r) => Some(Backbone::load(home, r.backbone, Head::LocalFeatures, SessionOptions { threads: opts.threads })?),
+            None => None,
+        };
         for chunk in todo.chunks(opts.commit_every.max(1)) {
             let paths: Vec<PathBuf> = chunk.iter().map(|im| PathBuf::from(&im.path)).collect();
             let mut feats: Vec<(usize, LocalFeatures)> = Vec::with_capacity(chunk.len());
@@ -141,20 +167,39 @@ pub fn add_images(
                 }
                 Ok(())
             })?;
+            let mut stored: Vec<Option<StoredFeatures>> = vec![None; chunk.len()];
+            if let (Some(r), Some(lnet)) = (&keep, lf_net.as_mut()) {
+                let ok: Vec<usize> = feats.iter().map(|(i, _)| *i).collect();
+                let ok_paths: Vec<PathBuf> = ok.iter().map(|&i| paths[i].clone()).collect();
+                extract_images(lnet, &ok_paths, r.extract_config(cfg.max_side), opts.batch, limits, |j, res| {
+                    match res {
+                        Ok(f) => stored[ok[j]] = Some(store_features(&f)),
+                        Err(e) => report.failed.push((ok_paths[j].clone(), format!("local features for re-ranking: {e}"))),
+                    }
+                    Ok(())
+                })?;
+            }
             let d = model.header.output_dim;
             let mut data = Vec::with_capacity(feats.len() * d);
             let mut items = Vec::with_capacity(feats.len());
+            let mut kept = Vec::new();
             for (i, f) in &feats {
+                if keep.is_some() && stored[*i].is_none() {
+                    continue; // its failure is reported above
+                }
                 match model.describe(f) {
                     Ok(v) => {
                         data.extend_from_slice(&v);
                         items.push(chunk[*i].clone());
+                        if let Some(s) = stored[*i].take() {
+                            kept.push(s);
+                        }
                     }
                     Err(e) => report.failed.push((paths[*i].clone(), format!("{e:#}"))),
                 }
             }
             let vectors = Array2::from_shape_vec((items.len(), d), data)?;
-            let r = writer.add(vectors.view(), &items)?;
+            let r = writer.add_with(vectors.view(), &items, keep.as_ref().map(|_| kept.as_slice()))?;
             report.added += r.added;
             report.already += r.skipped;
             progress(BuildProgress::Committed { len: writer.len() });
@@ -170,4 +215,17 @@ pub fn add_images(
         report.trained = true;
     }
     Ok(report)
+}
+
+/// An image's local features as the index keeps them: unit rows quantised to 8 bits with one
+/// scale per feature (the format re-ranking matches).
+pub fn store_features(f: &LocalFeatures) -> StoredFeatures {
+    let mut desc = f.desc.clone();
+    vpr_core::l2_normalize_rows(&mut desc);
+    let q = vpr_verify::quantize_i8(desc.view(), vpr_verify::I8Scale::PerVector);
+    StoredFeatures {
+        xy: f.xy.iter().copied().collect(),
+        scales: (0..q.codes.nrows()).map(|i| q.scale_of(i)).collect(),
+        codes: q.codes.iter().copied().collect(),
+    }
 }

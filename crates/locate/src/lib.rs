@@ -11,4 +11,4 @@ pub mod build;
 pub mod locator;
 
 pub use build::{add_images, BuildOptions, BuildProgress, BuildReport};
-pub use locator::{Located, Locator, LocatorOptions, Match, Timings};
+pub use locator::{Located, Locator, LocatorOptions, Match, Rerank, Timings};

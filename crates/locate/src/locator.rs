@@ -14,7 +14,8 @@ use std::time::Instant;
 use vpr_backbone::local::{extract_batch, prepare_for};
 use vpr_backbone::{Backbone, Head, SessionOptions};
 pub use vpr_core::Match;
-use vpr_core::{Estimate, ExtractConfig, Place};
+use vpr_core::{Estimate, ExtractConfig, Hit, ItemId, Place};
+use vpr_verify::{CandidateFeatures, DbDescriptors, QuantizedI8, QueryFeatures, RerankSpec};
 use vpr_geo::estimate::{estimate_position, Candidate, EstimateConfig};
 use vpr_index::{Index, IndexReader, SearchParams};
 use vpr_pool::model::Model;
@@ -27,8 +28,10 @@ pub struct LocatorOptions {
     pub workers: usize,
     /// Inverted lists scanned per query (IVF indexes).
     pub nprobe: usize,
-    /// Shortlist re-ranked exactly (`+R` indexes).
-    pub rerank: usize,
+    /// Shortlist re-scored exactly from the stored vectors (`+R` indexes).
+    pub refine: usize,
+    /// Geometric re-ranking of the top matches.
+    pub rerank: Rerank,
     /// Matches the position estimate draws on.
     pub estimate: EstimateConfig,
     /// Decode limits for query images.
@@ -42,11 +45,25 @@ impl Default for LocatorOptions {
             threads: cores,
             workers: 1,
             nprobe: 32,
-            rerank: 100,
+            refine: 100,
+            rerank: Rerank::Index,
             estimate: EstimateConfig::default(),
             limits: vpr_data::ImageLimits::default(),
         }
     }
+}
+
+/// Whether (and how) the top matches are re-ranked by geometric verification.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub enum Rerank {
+    /// As the index was built for: with the re-ranking its stored local features were made for,
+    /// or none when it stores none.
+    #[default]
+    Index,
+    /// Never.
+    Off,
+    /// With these settings (its backbone and feature count must be the ones the index stores).
+    With(RerankSpec),
 }
 
 /// Milliseconds per stage of one query.
@@ -58,6 +75,9 @@ pub struct Timings {
     /// Local PCA, pooling and reduction to the global descriptor.
     pub pool_ms: f64,
     pub search_ms: f64,
+    /// The query's local features for re-ranking (its own network) and the verification of the
+    /// top K; 0 without re-ranking.
+    pub rerank_ms: f64,
     pub total_ms: f64,
 }
 
@@ -101,6 +121,9 @@ pub struct Locator {
     index: Index,
     items: Vec<Place>,
     opts: LocatorOptions,
+    /// The effective re-ranking, its network sessions, and the stored features (kept mapped).
+    rerank: Option<(RerankSpec, SessionPool)>,
+    reader: IndexReader,
 }
 
 impl Locator {
@@ -121,6 +144,34 @@ impl Locator {
         }
         let seed = reader.meta().trained.as_ref().map_or(1, |t| t.seed);
         let index = reader.index(seed)?;
+        let stored: Option<RerankSpec> = match &reader.meta().local_features {
+            None => None,
+            Some(lf) => Some(lf.spec.parse().map_err(|e: String| anyhow::anyhow!("{}: {e}", index_dir.display()))?),
+        };
+        let spec = match (&opts.rerank, stored) {
+            (Rerank::Off, _) | (Rerank::Index, None) => None,
+            (Rerank::Index, Some(s)) => Some(s),
+            (Rerank::With(want), None) => bail!(
+                "{}: the index stores no local features, so it cannot re-rank with {want}; build it with `vpr index build --rerank {want}` (or query without --rerank)",
+                index_dir.display()
+            ),
+            (Rerank::With(want), Some(have)) => {
+                if want.backbone != have.backbone || want.features > have.features {
+                    bail!("{}: the index stores the local features of {have}; {want} needs other ones", index_dir.display());
+                }
+                Some(want.clone())
+            }
+        };
+        let rerank = match spec {
+            None => None,
+            Some(s) => {
+                let mut nets = Vec::new();
+                for _ in 0..opts.workers.max(1) {
+                    nets.push(Backbone::load(home, s.backbone, Head::LocalFeatures, SessionOptions { threads: opts.threads })?);
+                }
+                Some((s, SessionPool { free: Mutex::new(nets), ready: Condvar::new() }))
+            }
+        };
         Ok(Locator {
             dir: index_dir.to_path_buf(),
             cfg: model.extract_config(),
@@ -129,6 +180,8 @@ impl Locator {
             index,
             items: reader.items().to_vec(),
             opts,
+            rerank,
+            reader,
         })
     }
 
@@ -142,6 +195,11 @@ impl Locator {
 
     pub fn index(&self) -> &Index {
         &self.index
+    }
+
+    /// The geometric re-ranking queries get (None: first-stage order).
+    pub fn rerank(&self) -> Option<&RerankSpec> {
+        self.rerank.as_ref().map(|(s, _)| s)
     }
 
     /// Database items by ordinal.
@@ -192,10 +250,15 @@ impl Locator {
     pub fn locate_image(&self, img: &image::RgbImage, top: usize) -> Result<Located> {
         let (v, mut timings) = self.describe(img)?;
         let t = Instant::now();
-        let k = top.max(1).max(self.opts.estimate.top_k);
-        let params = SearchParams { nprobe: self.opts.nprobe, rerank: self.opts.rerank };
-        let hits = self.index.search_hits(&v, k, params)?.pop().unwrap_or_default();
+        let k = top.max(1).max(self.opts.estimate.top_k).max(self.rerank().map_or(0, |r| r.k));
+        let params = SearchParams { nprobe: self.opts.nprobe, rerank: self.opts.refine };
+        let mut hits = self.index.search_hits(&v, k, params)?.pop().unwrap_or_default();
         timings.search_ms = ms(t);
+        if let Some((spec, nets)) = &self.rerank {
+            let t = Instant::now();
+            hits = self.geometric_rerank(img, &hits, spec, nets)?;
+            timings.rerank_ms = ms(t);
+        }
         let all: Vec<Match> = hits
             .iter()
             .enumerate()
@@ -208,8 +271,42 @@ impl Locator {
         let estimate = estimate_position(&cands, &self.opts.estimate);
         let mut matches = all;
         matches.truncate(top.max(1));
-        timings.total_ms = timings.features_ms + timings.pool_ms + timings.search_ms;
+        timings.total_ms = timings.features_ms + timings.pool_ms + timings.search_ms + timings.rerank_ms;
         Ok(Located { matches, estimate, timings })
+    }
+
+    /// Re-orders `hits` (best first) by geometric verification of the top `spec.k` against the
+    /// index's stored local features: verified candidates first by inliers, their score raised
+    /// above every unverified one (global + 1 + inliers / 1000, so the position estimate draws
+    /// on them), the rest in first-stage order.
+    fn geometric_rerank(&self, img: &image::RgbImage, hits: &[Hit], spec: &RerankSpec, nets: &SessionPool) -> Result<Vec<Hit>> {
+        let cfg = spec.extract_config(self.cfg.max_side);
+        let prepared = prepare_for(img, &cfg);
+        let feats = nets.with(|net| extract_batch(net, &[&prepared], cfg))?;
+        let Some(f) = feats.into_iter().next() else { bail!("the re-ranking network returned no features") };
+        let mut desc = f.desc.clone();
+        vpr_core::l2_normalize_rows(&mut desc);
+        let q = QueryFeatures::new(f.xy.view(), desc.view()).map_err(|e| anyhow::anyhow!("query features: {e}"))?;
+        let shortlist: Vec<(ItemId, f32)> = hits.iter().map(|h| (h.id, h.score)).collect();
+        let dim = self.reader.meta().local_features.as_ref().map_or(0, |l| l.dim);
+        let lookup = |&id: &ItemId| -> Option<CandidateFeatures> {
+            let s = self.reader.local_features(id as usize)?;
+            let n = s.scales.len();
+            let kp = ndarray::Array2::from_shape_vec((n, 2), s.xy.to_vec()).ok()?;
+            let codes = ndarray::Array2::from_shape_vec((n, dim), s.codes.to_vec()).ok()?;
+            Some(CandidateFeatures { kp, desc: DbDescriptors::I8(QuantizedI8 { codes, scales: s.scales.to_vec() }) })
+        };
+        let r = vpr_verify::rerank(&q, &shortlist, lookup, &spec.config(1)).map_err(|e| anyhow::anyhow!("re-ranking: {e}"))?;
+        Ok(r.iter()
+            .map(|c| {
+                let score = match spec.fused {
+                    Some(_) => c.score as f32,
+                    None if c.verified => c.global_score + 1.0 + c.inliers as f32 / 1000.0,
+                    None => c.global_score,
+                };
+                Hit { id: c.id, score }
+            })
+            .collect())
     }
 }
 
@@ -235,7 +332,6 @@ fn ms(t: Instant) -> f64 {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use vpr_core::ItemId;
 
     fn m(rank: usize, lat: Option<f64>, score: f32) -> Match {
         let mut place = Place::new(format!("p{rank}"), format!("p{rank}.jpg"));

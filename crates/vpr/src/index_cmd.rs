@@ -60,6 +60,10 @@ pub struct BuildArgs {
     /// Search structure, FAISS-style: Flat, FlatF16, PQ32, IVF1024,PQ64, IVF4096,PQ32+R, OPQ32,IVF1024,PQ32+R.
     #[arg(long, default_value = "Flat")]
     factory: String,
+    /// Keep every image's local features so queries can be re-ranked by geometric verification,
+    /// e.g. `rerank(xfeat;k=100)` (recorded in the index; queries re-rank with it by default).
+    #[arg(long)]
+    rerank: Option<String>,
     #[command(flatten)]
     run: RunArgs,
 }
@@ -108,7 +112,8 @@ pub fn run(home: &Path, cmd: IndexCmd) -> Result<()> {
     match cmd {
         IndexCmd::Build(a) => {
             let images = db_images(&a.source)?;
-            let opts = options(&a.run, a.factory, false);
+            let mut opts = options(&a.run, a.factory, false);
+            opts.local_features = a.rerank.as_deref().map(|r| r.parse().map_err(|e: String| anyhow::anyhow!("--rerank: {e}"))).transpose()?;
             build(home, &a.out, Some(&a.model), &images, &opts)
         }
         IndexCmd::Add(a) => {
@@ -129,7 +134,7 @@ pub fn run(home: &Path, cmd: IndexCmd) -> Result<()> {
 
 fn options(r: &RunArgs, factory: String, retrain: bool) -> BuildOptions {
     let threads = r.threads.unwrap_or_else(|| std::thread::available_parallelism().map_or(2, |n| n.get()));
-    BuildOptions { factory, commit_every: r.commit_every, batch: r.batch, threads, seed: r.seed, train: true, retrain }
+    BuildOptions { factory, commit_every: r.commit_every, batch: r.batch, threads, seed: r.seed, train: true, retrain, local_features: None }
 }
 
 fn build(home: &Path, dir: &Path, model: Option<&Path>, images: &[Place], opts: &BuildOptions) -> Result<()> {
@@ -271,6 +276,7 @@ fn info(dir: &Path, json: bool) -> Result<()> {
     let frames = items.iter().filter(|i| i.frame.is_some()).count();
     let headings = items.iter().filter(|i| i.heading_deg.is_some()).count();
     let bytes: u64 = std::fs::read_dir(dir)?.filter_map(|e| e.ok()?.metadata().ok()).map(|m| m.len()).sum();
+    let lf_bytes: u64 = m.segments.iter().filter_map(|s| s.features.as_ref()).map(|f| f.bytes).sum();
     let (mut lat0, mut lat1, mut lon0, mut lon1) = (f64::INFINITY, f64::NEG_INFINITY, f64::INFINITY, f64::NEG_INFINITY);
     for i in items {
         if let (Some(a), Some(o)) = (i.lat, i.lon) {
@@ -298,6 +304,11 @@ fn info(dir: &Path, json: bool) -> Result<()> {
         "with_frame": frames,
         "with_heading": headings,
         "bounds": (geo > 0).then(|| serde_json::json!({"lat": [lat0, lat1], "lon": [lon0, lon1]})),
+        "local_features": m.local_features.as_ref().map(|lf| serde_json::json!({
+            "rerank": lf.spec,
+            "dim": lf.dim,
+            "bytes_per_image": lf_bytes / items.len().max(1) as u64,
+        })),
         "bytes_on_disk": bytes,
     });
     if json {
@@ -317,6 +328,15 @@ fn info(dir: &Path, json: bool) -> Result<()> {
         None => "exact scan, no training needed".into(),
     };
     println!("structure  {} ({}, {:?} storage), {trained}", m.factory, m.metric, m.storage);
+    match &m.local_features {
+        Some(lf) => println!(
+            "features   {} ({}-D local features kept for re-ranking, {:.1} kB per image)",
+            lf.spec,
+            lf.dim,
+            lf_bytes as f64 / 1e3 / items.len().max(1) as f64
+        ),
+        None => println!("features   none kept (queries cannot be re-ranked; build with --rerank to keep them)"),
+    }
     println!("on disk    {:.1} MB", bytes as f64 / 1e6);
     Ok(())
 }

@@ -21,6 +21,13 @@ pub struct QueryArgs {
     /// Inverted lists scanned per query (IVF indexes).
     #[arg(long, default_value_t = 32)]
     nprobe: usize,
+    /// Re-rank the top K by geometric verification, e.g. `rerank(xfeat;k=100)` (default: as the
+    /// index was built; the index must keep the matching local features).
+    #[arg(long, conflicts_with = "no_rerank")]
+    rerank: Option<String>,
+    /// First-stage order only, even if the index could re-rank.
+    #[arg(long)]
+    no_rerank: bool,
     /// Images processed at once (each with its own network session).
     #[arg(long, default_value_t = 2)]
     parallel: usize,
@@ -48,7 +55,8 @@ pub fn run(home: &Path, a: QueryArgs) -> Result<()> {
     }
     let cores = std::thread::available_parallelism().map_or(2, |n| n.get());
     let workers = a.parallel.clamp(1, paths.len());
-    let opts = LocatorOptions { workers, threads: (cores / workers).max(1), nprobe: a.nprobe, ..Default::default() };
+    let rerank = crate::serve::rerank_mode(a.rerank.as_deref(), a.no_rerank)?;
+    let opts = LocatorOptions { workers, threads: (cores / workers).max(1), nprobe: a.nprobe, rerank, ..Default::default() };
     let locator = Locator::open(home, &a.index, opts)?;
     let pool = rayon::ThreadPoolBuilder::new().num_threads(workers).build()?;
     let results: Vec<Result<Located>> = pool.install(|| paths.par_iter().map(|p| locator.locate_file(p, a.top)).collect());
@@ -113,8 +121,8 @@ fn print_one(q: &str, l: &Located) {
     }
     let t = &l.timings;
     println!(
-        "  time       {:.0} ms (decode {:.0}, features {:.0}, pooling {:.0}, search {:.1})",
-        t.total_ms, t.decode_ms, t.features_ms, t.pool_ms, t.search_ms
+        "  time       {:.0} ms (decode {:.0}, features {:.0}, pooling {:.0}, search {:.1}, re-ranking {:.0})",
+        t.total_ms, t.decode_ms, t.features_ms, t.pool_ms, t.search_ms, t.rerank_ms
     );
 }
 

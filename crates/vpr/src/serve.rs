@@ -63,6 +63,22 @@ struct RunArgs {
     /// Inverted lists scanned per query (IVF indexes).
     #[arg(long, default_value_t = 32)]
     nprobe: usize,
+    /// Re-rank the top K by geometric verification, e.g. `rerank(xfeat;k=100)` (default: as the
+    /// index was built).
+    #[arg(long, conflicts_with = "no_rerank")]
+    rerank: Option<String>,
+    /// First-stage order only, even if the index could re-rank.
+    #[arg(long)]
+    no_rerank: bool,
+}
+
+/// The re-ranking a query or the service asks for.
+pub fn rerank_mode(spec: Option<&str>, off: bool) -> Result<vpr_locate::Rerank> {
+    Ok(match (spec, off) {
+        (_, true) => vpr_locate::Rerank::Off,
+        (Some(s), false) => vpr_locate::Rerank::With(s.parse().map_err(|e: String| anyhow::anyhow!("--rerank: {e}"))?),
+        (None, false) => vpr_locate::Rerank::Index,
+    })
 }
 
 #[derive(Args)]
@@ -104,7 +120,12 @@ impl LocateService for LocatorService {
         let r = self.locator.locate_image(image, top)?;
         let t = r.timings;
         let timings_ms =
-            BTreeMap::from([("features".to_string(), t.features_ms), ("pool".into(), t.pool_ms), ("search".into(), t.search_ms)]);
+            BTreeMap::from([
+                ("features".to_string(), t.features_ms),
+                ("pool".into(), t.pool_ms),
+                ("search".into(), t.search_ms),
+                ("rerank".into(), t.rerank_ms),
+            ]);
         Ok(Outcome { matches: r.matches, estimate: r.estimate, timings_ms })
     }
 
@@ -128,12 +149,14 @@ fn serve(home: &Path, a: RunArgs) -> Result<()> {
     let cores = std::thread::available_parallelism().map_or(2, |n| n.get());
     let threads = a.threads.unwrap_or((cores / a.workers).max(1));
     let limits = vpr_data::ImageLimits { max_side: a.max_side, max_pixels: a.max_megapixels.saturating_mul(1_000_000) };
-    let opts = LocatorOptions { workers: a.workers, threads, nprobe: a.nprobe, limits, ..Default::default() };
+    let rerank = rerank_mode(a.rerank.as_deref(), a.no_rerank)?;
+    let opts = LocatorOptions { workers: a.workers, threads, nprobe: a.nprobe, limits, rerank, ..Default::default() };
     let t = std::time::Instant::now();
     let locator = Locator::open(home, &index, opts).with_context(|| format!("{}: cannot open the index", index.display()))?;
     let info = serde_json::json!({
         "index": index.display().to_string(),
-        "pipeline": locator.model().header.pipeline,
+        "pipeline": locator.model().header.pipeline.to_string(),
+        "rerank": locator.rerank().map(|r| r.to_string()),
         "images": locator.items().len(),
         "workers": a.workers,
         "threads_per_worker": threads,

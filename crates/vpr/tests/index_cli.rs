@@ -86,6 +86,55 @@ fn build_query_and_info_on_gardens_point() {
     assert!(!o.status.success() && text(&o).contains("truncated"), "{}", text(&o));
 }
 
+/// An index built with `--rerank` keeps every image's XFeat features (reported by `index info`)
+/// and re-ranks queries with them by default; `--no-rerank` gives the first-stage order; an index
+/// without stored features refuses `--rerank` with a clear error.
+#[test]
+fn an_index_with_local_features_re_ranks_queries() {
+    let d = tempfile::tempdir().unwrap();
+    let model = d.path().join("gp.vprm");
+    train(&shared("gardens-point-mini/ref"), "spoc", &model);
+    let plain = d.path().join("plain");
+    let o = vpr(&["index", "build", "--model", s(&model), "--dataset", s(&shared("gardens-point-mini")), "--out", s(&plain)]);
+    assert!(o.status.success(), "{}", text(&o));
+    let o = vpr(&["query", "--index", s(&plain), "--rerank", "rerank(xfeat;k=5)", s(&shared("gardens-point-mini/query/0.jpg"))]);
+    assert!(!o.status.success() && text(&o).contains("stores no local features") && text(&o).contains("--rerank"), "{}", text(&o));
+
+    let index = d.path().join("rr");
+    let o = vpr(&[
+        "index", "build", "--model", s(&model), "--dataset", s(&shared("gardens-point-mini")), "--out", s(&index), "--rerank", "rerank(xfeat;k=5;n=256)",
+        "--commit-every", "4",
+    ]);
+    assert!(o.status.success(), "{}", text(&o));
+    let o = vpr(&["index", "info", "--index", s(&index), "--json"]);
+    let info: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(info["local_features"]["rerank"], "rerank(xfeat;k=5;n=256)");
+    assert_eq!(info["local_features"]["dim"], 64);
+    let per_image = info["local_features"]["bytes_per_image"].as_u64().unwrap();
+    assert!(per_image > 1000 && per_image <= 8 + 256 * 76 + 16, "{per_image} bytes per image");
+
+    let q = shared("gardens-point-mini/ref");
+    let json = d.path().join("rr.json");
+    let o = vpr(&["query", "--index", s(&index), s(&q), "--top", "3", "--json", s(&json)]);
+    assert!(o.status.success(), "{}", text(&o));
+    let res: Vec<serde_json::Value> = serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
+    for r in &res {
+        let name = Path::new(r["query"].as_str().unwrap()).file_name().unwrap().to_string_lossy().into_owned();
+        // A database image as query verifies against itself with hundreds of inliers.
+        assert_eq!(r["matches"][0]["id"], format!("ref/{name}"));
+        assert!(r["matches"][0]["score"].as_f64().unwrap() > 1.2, "verified: score lifted above 1: {}", r["matches"][0]);
+        assert!(r["timings"]["rerank_ms"].as_f64().unwrap() > 0.0);
+    }
+    let o = vpr(&["query", "--index", s(&index), "--no-rerank", s(&shared("gardens-point-mini/ref/3.jpg")), "--json", s(&json)]);
+    assert!(o.status.success(), "{}", text(&o));
+    let res: Vec<serde_json::Value> = serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
+    assert_eq!(res[0]["timings"]["rerank_ms"].as_f64(), Some(0.0));
+    assert!(res[0]["matches"][0]["score"].as_f64().unwrap() <= 1.0 + 1e-6);
+    // Asking for more features than the index keeps is refused.
+    let o = vpr(&["query", "--index", s(&index), "--rerank", "rerank(xfeat;k=5;n=2048)", s(&shared("gardens-point-mini/ref/3.jpg"))]);
+    assert!(!o.status.success() && text(&o).contains("needs other ones"), "{}", text(&o));
+}
+
 /// A small deterministic generator for kill times (seeded from the clock, printed on failure).
 struct Lcg(u64);
 impl Lcg {
