@@ -16,4 +16,4 @@ pub mod torch;
 pub mod xfeat;
 
 pub use backbone::{image_tensor, Backbone, BackboneKind, Head};
-pub use runtime::SessionOptions;
+pub use runtime::{set_device, Device, SessionOptions};

@@ -5,6 +5,7 @@
 pub mod backbone;
 pub mod kmeans_pca;
 pub mod query;
+pub mod scale;
 pub mod scripts;
 pub mod search;
 
@@ -21,9 +22,11 @@ pub enum BenchCmd {
     /// PCA fit beside numpy / scikit-learn on the same matrices.
     Pca(PcaArgs),
     /// Index build time, bytes per vector, QPS and recall of exact and IVF-PQ search beside FAISS.
-    Search(query::SearchArgs),
+    Search(query::BenchSearchArgs),
     /// One photo from file to ranked places (decode, CNN, pooling, search), per stage.
-    Query(query::QueryArgs),
+    Query(query::BenchQueryArgs),
+    /// Peak memory and wall time of training, evaluating and indexing against database size.
+    Scale(scale::ScaleArgs),
 }
 
 #[derive(Args)]
@@ -61,6 +64,7 @@ pub fn run(home: &Path, cmd: BenchCmd) -> Result<()> {
         BenchCmd::Backbone(a) => backbone::backbone(home, a),
         BenchCmd::Search(a) => query::search(a),
         BenchCmd::Query(a) => query::query(home, a),
+        BenchCmd::Scale(a) => scale::scale(a),
         BenchCmd::Kmeans(a) => {
             let cfg = kmeans_pca::KMeansBenchConfig {
                 n_points: a.points,

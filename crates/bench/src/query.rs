@@ -15,7 +15,7 @@ fn daejeon_csv(given: &Option<PathBuf>) -> Option<PathBuf> {
 }
 
 #[derive(Args)]
-pub struct SearchArgs {
+pub struct BenchSearchArgs {
     /// Database sizes and dimensions as N:D, comma-separated. 259040 places the vectors at the
     /// Daejeon520 panoramas (8 per panorama).
     #[arg(long, default_value = "259040:256,259040:1024", value_delimiter = ',')]
@@ -47,7 +47,7 @@ pub struct SearchArgs {
     no_faiss: bool,
 }
 
-pub fn search(a: SearchArgs) -> Result<()> {
+pub fn search(a: BenchSearchArgs) -> Result<()> {
     let sizes = a
         .sizes
         .iter()
@@ -77,7 +77,7 @@ pub fn search(a: SearchArgs) -> Result<()> {
 }
 
 #[derive(Args)]
-pub struct QueryArgs {
+pub struct BenchQueryArgs {
     /// A built index: its model describes the photo, its descriptors seed the database.
     #[arg(long)]
     index: PathBuf,
@@ -114,7 +114,7 @@ fn percentile(v: &[f64], p: f64) -> f64 {
     vpr_core::stats::percentile(v, p * 100.0).unwrap_or(f64::NAN)
 }
 
-pub fn query(home: &Path, a: QueryArgs) -> Result<()> {
+pub fn query(home: &Path, a: BenchQueryArgs) -> Result<()> {
     let photo = match &a.image {
         Some(p) => p.clone(),
         None => default_photo(home)?,

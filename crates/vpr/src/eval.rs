@@ -104,6 +104,15 @@ pub struct EvalArgs {
     /// known (default: 45 on leave-one-out sets with headings, ignored otherwise).
     #[arg(long)]
     heading_tolerance: Option<f64>,
+    /// Position estimate: matches it draws on (the best K).
+    #[arg(long, default_value_t = vpr_geo::EstimateConfig::default().top_k)]
+    estimate_top_k: usize,
+    /// Position estimate: matches within this many metres vote for the same place.
+    #[arg(long, default_value_t = vpr_geo::EstimateConfig::default().cluster_radius_m)]
+    estimate_cluster_m: f64,
+    /// Position estimate: softmax temperature on the match scores.
+    #[arg(long, default_value_t = vpr_geo::EstimateConfig::default().temperature)]
+    estimate_temperature: f32,
     /// Run every pipeline again even if the report folder holds its finished results.
     #[arg(long)]
     rerun: bool,
@@ -360,19 +369,6 @@ fn label_of(arg: &str) -> String {
     }
 }
 
-/// What identifies a dataset's contents for the resume key: every database and query path with
-/// its position, and the protocol.
-fn dataset_fingerprint(ds: &Dataset) -> String {
-    let mut s = String::new();
-    for (tag, items) in [("db", &ds.db), ("q", &ds.queries)] {
-        for it in items.iter() {
-            s.push_str(&format!("{tag}\u{1f}{}\u{1f}{:?}\u{1f}{:?}\u{1f}{:?}\n", it.path, it.position, it.heading_deg, it.panorama_id));
-        }
-    }
-    s.push_str(&format!("loo={} positives={}", ds.leave_one_out, ds.positives.is_some()));
-    vpr_core::sha256_hex(s.as_bytes())
-}
-
 pub fn run(home: &Path, a: EvalArgs) -> Result<()> {
     if let Some(t) = a.threads {
         // Only the first configuration of the global pool counts; later calls are harmless.
@@ -454,7 +450,12 @@ pub fn run(home: &Path, a: EvalArgs) -> Result<()> {
         truth,
         heading_tolerance_deg: a.heading_tolerance,
         max_n: a.top_n,
-        ..Default::default()
+        estimate: vpr_geo::EstimateConfig {
+            top_k: a.estimate_top_k,
+            cluster_radius_m: a.estimate_cluster_m,
+            temperature: a.estimate_temperature,
+            ..Default::default()
+        },
     };
     let sweep_ts = report::score::sweep_thresholds(&ds, &score_cfg).0;
     let needs_pos = subset::needs_positions(&ds, &sweep_ts, truth);
@@ -548,7 +549,7 @@ pub fn run(home: &Path, a: EvalArgs) -> Result<()> {
     if let Some(t) = truth_lists.heading_tolerance_deg {
         notes.push(format!("positives must look within {t} degrees of the query's heading (where both are known)"));
     }
-    let fingerprint = dataset_fingerprint(sds);
+    let fingerprint = resume::dataset_fingerprint(sds);
     let db_images: Vec<usize> = sub.db_map.iter().map(|&i| item_image[i]).collect();
     let q_images: Vec<usize> = sub.query_map.iter().map(|&q| item_image[n_db + q]).collect();
 
@@ -640,7 +641,11 @@ pub fn run(home: &Path, a: EvalArgs) -> Result<()> {
                 env!("CARGO_PKG_VERSION"),
             ]);
             // A finished method with the same inputs: reload its ranking, score it again.
-            let reloaded = if a.rerun { None } else { reload(&mdir, &key, sds, &truth_lists, &score_cfg, k, label)? };
+            let reloaded = if a.rerun { None } else { resume::reload(&mdir, &key, sds, &truth_lists, &score_cfg)?.map(|(r, rk)| {
+                eprintln!("{} {label}: finished in an earlier run ({}), reloaded", k.name(), mdir.display());
+                print_row(k, label, &r.scores.main, r.descriptor_dim, r.train_seconds + r.describe_seconds + r.search_seconds);
+                (r, rk)
+            }) };
             let first_dim;
             match reloaded {
                 Some((report, ranking)) => {
@@ -702,7 +707,7 @@ pub fn run(home: &Path, a: EvalArgs) -> Result<()> {
                     resume::save(&mdir, &rec)?;
                     print_row(k, label, &scores.main, rec.descriptor_dim, rec.train_seconds + rec.describe_seconds + rec.search_seconds);
                     first_dim = rec.descriptor_dim;
-                    methods_out.push(report_of(rec, scores));
+                    methods_out.push(resume::report_of(rec, scores));
                     rankings.push(out.ranking);
                 }
             }
@@ -711,7 +716,11 @@ pub fn run(home: &Path, a: EvalArgs) -> Result<()> {
                 let rdir = format!("{dir}__rerank");
                 let rdir_path = a.out.join(&rdir);
                 let rkey = resume::method_key(&[&key, &rs.to_string()]);
-                match if a.rerun { None } else { reload(&rdir_path, &rkey, sds, &truth_lists, &score_cfg, k, &rlabel)? } {
+                match if a.rerun { None } else { resume::reload(&rdir_path, &rkey, sds, &truth_lists, &score_cfg)?.map(|(r, rk)| {
+                    eprintln!("{} {rlabel}: finished in an earlier run ({}), reloaded", k.name(), rdir_path.display());
+                    print_row(k, &rlabel, &r.scores.main, r.descriptor_dim, r.search_seconds);
+                    (r, rk)
+                }) } {
                     Some((report, ranking)) => {
                         methods_out.push(report);
                         rankings.push(ranking);
@@ -754,7 +763,7 @@ pub fn run(home: &Path, a: EvalArgs) -> Result<()> {
                                 resume::save(&rdir_path, &rec)?;
                                 print_row(k, &rlabel, &scores.main, first_dim, rec.search_seconds);
                                 eprintln!("  re-ranking: {:.1} ms per query", rr.ms_per_query);
-                                methods_out.push(report_of(rec, scores));
+                                methods_out.push(resume::report_of(rec, scores));
                                 rankings.push(rr.ranking);
                             }
                         }
@@ -806,47 +815,6 @@ pub fn run(home: &Path, a: EvalArgs) -> Result<()> {
         bail!("every method failed");
     }
     Ok(())
-}
-
-/// A method's report from its record.
-fn report_of(rec: MethodRecord, scores: report::Scores) -> MethodReport {
-    MethodReport {
-        backbone: rec.backbone,
-        pipeline: rec.pipeline,
-        label: rec.label,
-        dir: rec.dir,
-        descriptor_dim: rec.descriptor_dim,
-        train_seconds: rec.train_seconds,
-        describe_seconds: rec.describe_seconds,
-        search_seconds: rec.search_seconds,
-        notes: rec.notes,
-        scores,
-    }
-}
-
-/// A finished method's report and ranking from an earlier run with the same key, scored again.
-fn reload(
-    dir: &Path,
-    key: &str,
-    sds: &Dataset,
-    truth: &report::Truth,
-    cfg: &report::ScoreConfig,
-    k: BackboneKind,
-    label: &str,
-) -> Result<Option<(MethodReport, Vec<Vec<(usize, f32)>>)>> {
-    let Some(rec) = resume::load(dir, key) else { return Ok(None) };
-    match resume::load_ranking(dir, sds.queries.len(), sds.db.len()) {
-        Ok(ranking) => {
-            let scores = report::score(sds, truth, &ranking, cfg)?;
-            eprintln!("{} {label}: finished in an earlier run ({}), reloaded", k.name(), dir.display());
-            print_row(k, label, &scores.main, rec.descriptor_dim, rec.train_seconds + rec.describe_seconds + rec.search_seconds);
-            Ok(Some((report_of(rec, scores), ranking)))
-        }
-        Err(e) => {
-            eprintln!("{} {label}: earlier results unreadable ({e:#}); running again", k.name());
-            Ok(None)
-        }
-    }
 }
 
 /// The features re-ranking matches: the first `n` (they are score-sorted), unit rows.

@@ -22,6 +22,10 @@ struct Cli {
     /// vpr home directory (weights, ONNX Runtime, labels). Default: $VPR_HOME or ~/.local/share/vpr.
     #[arg(long, global = true, env = "VPR_HOME")]
     home: Option<PathBuf>,
+    /// Where networks run: cpu, or cuda (an NVIDIA GPU through ONNX Runtime's CUDA execution
+    /// provider; needs `vpr models fetch --gpu`).
+    #[arg(long, global = true, env = "VPR_DEVICE", default_value = "cpu")]
+    device: vpr_backbone::Device,
     #[command(subcommand)]
     cmd: Cmd,
 }
@@ -63,6 +67,7 @@ enum Cmd {
 fn main() {
     let cli = Cli::parse();
     let home = cli.home.clone().unwrap_or_else(vpr_backbone::store::default_home);
+    vpr_backbone::set_device(cli.device);
     let r: Result<()> = match cli.cmd {
         Cmd::Models { cmd } => models::run(&home, cmd),
         Cmd::Bench { cmd } => vpr_bench::run(&home, cmd),

@@ -16,6 +16,25 @@ fn top1(image: &Path, backbone: &str) -> String {
     line.trim_start()[3..].split(" (class").next().unwrap().to_string()
 }
 
+/// `--device cuda` on a machine without the GPU build of ONNX Runtime (or without a GPU) is a
+/// clear error, not a crash or a silent CPU run.
+#[test]
+fn cuda_without_its_runtime_is_a_clear_error() {
+    let out = tempfile::tempdir().unwrap();
+    let img = shared("tokyo-pair/database/tokyo_db.png");
+    let o = vpr(&["--device", "cuda", "features", img.to_str().unwrap(), "--out", out.path().to_str().unwrap()]);
+    assert!(!o.status.success());
+    let t = text(&o);
+    // Without the GPU build: how to get it; with it but no GPU: the provider cannot start.
+    assert!(
+        (t.contains("GPU build of ONNX Runtime") && t.contains("vpr models fetch --gpu")) || t.contains("CUDA execution provider cannot start"),
+        "{t}"
+    );
+    assert!(!t.contains("panicked"), "{t}");
+    let o = vpr(&["--device", "tpu", "models", "list"]);
+    assert!(!o.status.success() && text(&o).contains("unknown device"), "{}", text(&o));
+}
+
 #[test]
 fn classify_real_photos() {
     for b in ["effnet-lite0", "effnet-lite2"] {

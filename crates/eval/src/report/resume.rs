@@ -7,6 +7,9 @@ use std::path::Path;
 
 use anyhow::{bail, Context, Result};
 use serde::{Deserialize, Serialize};
+use vpr_dataset::Dataset;
+
+use super::{MethodReport, ScoreConfig, Scores, Truth};
 
 /// What a finished method folder records about itself.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -74,6 +77,56 @@ pub fn load_ranking(dir: &Path, queries: usize, db_len: usize) -> Result<Vec<Vec
             Ok(row)
         })
         .collect()
+}
+
+/// A method's report from its record.
+pub fn report_of(rec: MethodRecord, scores: Scores) -> MethodReport {
+    MethodReport {
+        backbone: rec.backbone,
+        pipeline: rec.pipeline,
+        label: rec.label,
+        dir: rec.dir,
+        descriptor_dim: rec.descriptor_dim,
+        train_seconds: rec.train_seconds,
+        describe_seconds: rec.describe_seconds,
+        search_seconds: rec.search_seconds,
+        notes: rec.notes,
+        scores,
+    }
+}
+
+/// A finished method's report and ranking from an earlier run with the same key, scored again.
+pub fn reload(
+    dir: &Path,
+    key: &str,
+    sds: &Dataset,
+    truth: &Truth,
+    cfg: &ScoreConfig,
+) -> Result<Option<(MethodReport, Vec<Vec<(usize, f32)>>)>> {
+    let Some(rec) = load(dir, key) else { return Ok(None) };
+    match load_ranking(dir, sds.queries.len(), sds.db.len()) {
+        Ok(ranking) => {
+            let scores = super::score(sds, truth, &ranking, cfg)?;
+            Ok(Some((report_of(rec, scores), ranking)))
+        }
+        Err(e) => {
+            eprintln!("{}: earlier results unreadable ({e:#}); running again", dir.display());
+            Ok(None)
+        }
+    }
+}
+
+/// What identifies a dataset's contents for the resume key: every database and query path with
+/// its position, and the protocol.
+pub fn dataset_fingerprint(ds: &Dataset) -> String {
+    let mut s = String::new();
+    for (tag, items) in [("db", &ds.db), ("q", &ds.queries)] {
+        for it in items.iter() {
+            s.push_str(&format!("{tag}\u{1f}{}\u{1f}{:?}\u{1f}{:?}\u{1f}{:?}\n", it.path, it.position, it.heading_deg, it.panorama_id));
+        }
+    }
+    s.push_str(&format!("loo={} positives={}", ds.leave_one_out, ds.positives.is_some()));
+    vpr_core::sha256_hex(s.as_bytes())
 }
 
 #[cfg(test)]

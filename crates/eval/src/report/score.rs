@@ -94,6 +94,51 @@ pub struct PositionSummary {
     pub estimate: Option<ErrorStats>,
     /// Queries for which the estimator returned nothing.
     pub no_estimate: usize,
+    /// Calibration of the reported radius: the share of estimates whose true position lies
+    /// within their own `radius_m` (a radius meant as ~2 sigma should hold ~90 %).
+    pub truth_inside_radius: Option<f64>,
+    /// Median reported radius (metres).
+    pub median_radius_m: Option<f64>,
+    /// Accuracy per confidence band: does the confidence rank the estimates?
+    pub by_confidence: Vec<ConfidenceBand>,
+}
+
+/// Estimates whose confidence lies in `[low, high)`.
+#[derive(Debug, Clone, Serialize)]
+pub struct ConfidenceBand {
+    pub low: f64,
+    pub high: f64,
+    pub count: usize,
+    /// Share of them within 25 m of the truth.
+    pub within_25m: f64,
+    pub median_error_m: Option<f64>,
+}
+
+/// Confidence bands reported.
+const BANDS: [(f64, f64); 4] = [(0.0, 0.3), (0.3, 0.6), (0.6, 0.9), (0.9, 1.01)];
+
+fn calibration(pe: &crate::position_error::PositionErrors) -> (Option<f64>, Option<f64>, Vec<ConfidenceBand>) {
+    let pairs: Vec<(&vpr_core::Estimate, f64)> =
+        pe.estimates.iter().zip(&pe.estimate).filter_map(|(e, err)| Some((e.as_ref()?, (*err)?))).collect();
+    if pairs.is_empty() {
+        return (None, None, Vec::new());
+    }
+    let inside = pairs.iter().filter(|(e, err)| *err <= e.radius_m).count() as f64 / pairs.len() as f64;
+    let radii: Vec<f64> = pairs.iter().map(|(e, _)| e.radius_m).collect();
+    let bands = BANDS
+        .iter()
+        .map(|&(low, high)| {
+            let errs: Vec<f64> = pairs.iter().filter(|(e, _)| e.confidence >= low && e.confidence < high).map(|(_, err)| *err).collect();
+            ConfidenceBand {
+                low,
+                high: high.min(1.0),
+                count: errs.len(),
+                within_25m: errs.iter().filter(|&&e| e <= 25.0).count() as f64 / errs.len().max(1) as f64,
+                median_error_m: crate::metrics::median(&errs),
+            }
+        })
+        .collect();
+    (Some(inside), crate::metrics::median(&radii), bands)
 }
 
 /// A method's scores.
@@ -276,10 +321,14 @@ pub fn score(ds: &Dataset, truth: &Truth, ranking: &[Vec<(usize, f32)>], cfg: &S
         let pe = position_errors(ds, ranking, &cfg.estimate)?;
         let est: Vec<f64> = pe.estimate.iter().flatten().copied().collect();
         let top1: Vec<f64> = pe.top1.iter().flatten().copied().collect();
+        let (truth_inside_radius, median_radius_m, by_confidence) = calibration(&pe);
         Some(PositionSummary {
             top1: stats(&top1),
             estimate: stats(&est),
             no_estimate: pe.estimates.iter().zip(&ds.queries).filter(|(e, q)| e.is_none() && q.position.is_some()).count(),
+            truth_inside_radius,
+            median_radius_m,
+            by_confidence,
         })
     } else {
         None

@@ -13,6 +13,11 @@ fn num(v: f64) -> String {
     }
 }
 
+/// Text for a Markdown table cell: `|` would end the cell.
+fn cell(s: &str) -> String {
+    s.replace('|', "\\|")
+}
+
 fn pct(v: f64) -> String {
     if v.is_finite() {
         format!("{:.1}", 100.0 * v)
@@ -114,15 +119,16 @@ pub fn markdown(r: &RunReport) -> String {
     for b in backbones(r) {
         let ms: Vec<&MethodReport> = r.methods.iter().filter(|m| m.backbone == b).collect();
         let _ = writeln!(o, "## {b}: Recall@N and Precision@N (%), {}\n", r.main_truth);
-        let _ = writeln!(o, "| method | dim | R@1 | R@5 | R@10 | R@20 | P@1 | P@5 | P@10 | P@20 | median top-1 error ({}) |", r.unit);
-        let _ = writeln!(o, "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|");
+        let _ = writeln!(o, "| method | dim | bytes | R@1 | R@5 | R@10 | R@20 | P@1 | P@5 | P@10 | P@20 | median top-1 error ({}) |", r.unit);
+        let _ = writeln!(o, "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|");
         for m in &ms {
             let e = &m.scores.main;
             let _ = writeln!(
                 o,
-                "| {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} |",
-                m.label,
+                "| {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} |",
+                cell(&m.label),
                 m.descriptor_dim,
+                m.descriptor_dim * 4,
                 pct(e.recall_at(1)),
                 pct(e.recall_at(5)),
                 pct(e.recall_at(10)),
@@ -138,7 +144,7 @@ pub fn markdown(r: &RunReport) -> String {
         let _ = writeln!(o, "| method | 1 | 2-5 | 6-10 | 11-20 | not within 20 |\n|---|---:|---:|---:|---:|---:|");
         for m in &ms {
             let x = m.scores.main.outcomes;
-            let _ = writeln!(o, "| {} | {} | {} | {} | {} | {} |", m.label, x.rank1, x.rank2_5, x.rank6_10, x.rank11_20, x.not_within_20);
+            let _ = writeln!(o, "| {} | {} | {} | {} | {} | {} |", cell(&m.label), x.rank1, x.rank2_5, x.rank6_10, x.rank11_20, x.not_within_20);
         }
         let sweep: Vec<&Entry> = ms.first().map(|m| m.scores.sweep.iter().filter(|e| e.threshold.is_some()).collect()).unwrap_or_default();
         if !sweep.is_empty() {
@@ -153,7 +159,7 @@ pub fn markdown(r: &RunReport) -> String {
                     .filter(|e| e.threshold.is_some())
                     .map(|e| format!("{} / {}", pct(e.recall_at(1)), pct(e.recall_at(5))))
                     .collect();
-                let _ = writeln!(o, "| {} | {} |", m.label, cells.join(" | "));
+                let _ = writeln!(o, "| {} | {} |", cell(&m.label), cells.join(" | "));
             }
         }
         if ms.iter().any(|m| m.scores.position.is_some()) {
@@ -168,7 +174,7 @@ pub fn markdown(r: &RunReport) -> String {
                 let _ = writeln!(
                     o,
                     "| {} | {} | {} | {} | {} | {} | {} | {} | {} |",
-                    m.label,
+                    cell(&m.label),
                     f(t.map(|s| s.median_m)),
                     f(t.map(|s| s.p90_m)),
                     t.map_or("n/a".into(), |s| pct(s.within_25m)),
@@ -180,21 +186,41 @@ pub fn markdown(r: &RunReport) -> String {
                 );
             }
         }
+        if ms.iter().any(|m| m.scores.position.as_ref().is_some_and(|p| p.truth_inside_radius.is_some())) {
+            let _ = writeln!(o, "\nCalibration of the estimate: how often the true position lies inside the reported radius, and accuracy (share within 25 m) by confidence.\n");
+            let _ = writeln!(o, "| method | truth inside radius | median radius (m) | conf <0.3 | 0.3-0.6 | 0.6-0.9 | >=0.9 |\n|---|---:|---:|---:|---:|---:|---:|");
+            for m in &ms {
+                let Some(p) = &m.scores.position else { continue };
+                let bands: Vec<String> = p.by_confidence.iter().map(|b| if b.count == 0 { "-".into() } else { format!("{} ({})", pct(b.within_25m), b.count) }).collect();
+                let _ = writeln!(
+                    o,
+                    "| {} | {} | {} | {} |",
+                    cell(&m.label),
+                    p.truth_inside_radius.map_or("n/a".into(), pct),
+                    p.median_radius_m.map_or("n/a".into(), |v| format!("{v:.1}")),
+                    bands.join(" | ")
+                );
+            }
+        }
         let _ = writeln!(o);
     }
-    let _ = writeln!(o, "## Methods\n\n| backbone | label | pipeline | dim | train s | describe s | search s | notes |\n|---|---|---|---:|---:|---:|---:|---|");
+    let _ = writeln!(o, "## Methods\n\nPer-stage cost per query: pooling (local PCA, pooling, reduction) = describe time / images described; search = search time / queries.\n\n| backbone | label | pipeline | dim | train s | describe s | search s | pool ms/image | search ms/query | notes |\n|---|---|---|---:|---:|---:|---:|---:|---:|---|");
+    let n_desc = (r.input.db_used + if r.input.queries_used == r.input.db_used { 0 } else { r.input.queries_used }).max(1) as f64;
+    let n_q = r.input.queries_used.max(1) as f64;
     for m in &r.methods {
         let _ = writeln!(
             o,
-            "| {} | {} | `{}` | {} | {:.1} | {:.1} | {:.2} | {} |",
+            "| {} | {} | `{}` | {} | {:.1} | {:.1} | {:.2} | {:.2} | {:.2} | {} |",
             m.backbone,
-            m.label,
+            cell(&m.label),
             m.pipeline.replace('|', "\\|"),
             m.descriptor_dim,
             m.train_seconds,
             m.describe_seconds,
             m.search_seconds,
-            m.notes.join("; ")
+            1e3 * m.describe_seconds / n_desc,
+            1e3 * m.search_seconds / n_q,
+            cell(&m.notes.join("; "))
         );
     }
     for f in &r.failed_methods {
