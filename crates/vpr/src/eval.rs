@@ -658,15 +658,9 @@ pub fn run(home: &Path, a: EvalArgs) -> Result<()> {
                     let q_src = CacheSource { ex, images: q_images.clone(), paths: &image_paths };
                     let bar = progress(0, &format!("{} {label}", k.name()));
                     let on = |s: Stage| match s {
-                        Stage::Training(TrainEvent::Stage { name, items }) => {
-                            bar.set_length(items);
-                            bar.set_message(name.to_string());
-                        }
+                        Stage::Training(TrainEvent::Stage { name, items }) => bar.stage(items, name),
                         Stage::Training(TrainEvent::Advance(n)) => bar.inc(n as u64),
-                        Stage::Describing { set, total } => {
-                            bar.set_length(total);
-                            bar.set_message(format!("describing the {set}"));
-                        }
+                        Stage::Describing { set, total } => bar.stage(total, format!("describing the {set}")),
                         Stage::Described(n) => bar.inc(n as u64),
                         Stage::Searching => bar.set_message("searching"),
                     };

@@ -23,6 +23,7 @@ pub struct Progress {
     total: AtomicU64,
     done: AtomicU64,
     started: Instant,
+    stage_started: Mutex<Instant>,
 }
 
 impl Progress {
@@ -50,6 +51,7 @@ impl Progress {
             total: AtomicU64::new(total as u64),
             done: AtomicU64::new(0),
             started: Instant::now(),
+            stage_started: Mutex::new(Instant::now()),
         }
     }
 
@@ -58,6 +60,19 @@ impl Progress {
         if let Some(b) = &self.bar {
             b.set_length(total as u64);
         }
+    }
+
+    /// Starts a new stage: the count restarts at 0 of `total`, with `msg` shown.
+    pub fn stage(&self, total: usize, msg: impl Into<String>) {
+        self.done.store(0, Ordering::Relaxed);
+        self.total.store(total as u64, Ordering::Relaxed);
+        *self.stage_started.lock().unwrap_or_else(|p| p.into_inner()) = Instant::now();
+        if let Some(b) = &self.bar {
+            b.set_length(total as u64);
+            b.set_position(0);
+            b.reset_eta();
+        }
+        self.set_message(msg);
     }
 
     pub fn inc(&self, n: u64) {
@@ -113,7 +128,7 @@ impl Progress {
 
     fn line(&self, done: u64, msg: &str) -> String {
         let total = self.total.load(Ordering::Relaxed);
-        let secs = self.started.elapsed().as_secs_f64().max(1e-9);
+        let secs = self.stage_started.lock().unwrap_or_else(|p| p.into_inner()).elapsed().as_secs_f64().max(1e-9);
         let rate = done as f64 / secs;
         let eta = if rate > 0.0 && total > done { format!(", ETA {}", clock((total - done) as f64 / rate)) } else { String::new() };
         let msg = if msg.is_empty() { String::new() } else { format!(" ({msg})") };

@@ -210,10 +210,7 @@ pub fn train(home: &Path, a: TrainArgs) -> Result<()> {
     let source = Cached { cache: &cache, entries };
     let bar = progress(0, "training");
     let m = vpr_pool::train::train(&spec, &source, &weights_sha256, &cfg, summary, &|e| match e {
-        TrainEvent::Stage { name, items } => {
-            bar.set_length(items);
-            bar.set_message(name.to_string());
-        }
+        TrainEvent::Stage { name, items } => bar.stage(items, name),
         TrainEvent::Advance(n) => bar.inc(n as u64),
     })?;
     bar.finish_and_clear();

@@ -224,13 +224,13 @@ pub fn markdown(r: &RunReport) -> String {
         );
     }
     for f in &r.failed_methods {
-        let _ = writeln!(o, "| {} | FAILED | `{}` | | | | | {} |", f.backbone, f.pipeline.replace('|', "\\|"), f.error.replace('|', "/"));
+        let _ = writeln!(o, "| {} | FAILED | `{}` | | | | | | | {} |", f.backbone, f.pipeline.replace('|', "\\|"), f.error.replace('|', "/"));
     }
-    let _ = writeln!(o, "\n## Local features\n\n| backbone | mode | top-K | max side | upscale to | images | extracted | from cache | failed | features/image | seconds |\n|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|");
+    let _ = writeln!(o, "\n## Local features\n\n| backbone | mode | top-K | max side | upscale to | images | extracted | from cache | failed | features/image | seconds | ms/image extracted |\n|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|");
     for x in &r.extraction {
         let _ = writeln!(
             o,
-            "| {} | {} | {} | {} | {} | {} | {} | {} | {} | {:.1} | {:.1} |",
+            "| {} | {} | {} | {} | {} | {} | {} | {} | {} | {:.1} | {:.1} | {} |",
             x.backbone,
             x.mode,
             x.top_k.map_or("all".into(), |k| k.to_string()),
@@ -241,7 +241,8 @@ pub fn markdown(r: &RunReport) -> String {
             x.from_cache,
             x.failed,
             x.mean_features_per_image,
-            x.seconds
+            x.seconds,
+            if x.extracted > 0 { format!("{:.0}", 1e3 * x.seconds / x.extracted as f64) } else { "(cached)".into() }
         );
     }
     if !r.notes.is_empty() {
