@@ -3,15 +3,39 @@
 
 Reads <dir>/base.npy, queries.npy, train.npy and config.json written by vpr_index::bench,
 builds each index with faiss.index_factory, times batch-1 and full-batch search, and writes
-<dir>/faiss_results.json plus one ids_<i>.npy (int64, nq x k) per result row so that vpr computes
-recall for both engines the same way. Requires `pip install faiss-cpu numpy`.
+<dir>/faiss_results.json ({"reference": how FAISS was built and threaded, "rows": [...]}) plus
+one ids_<i>.npy (int64, nq x k) per result row so that vpr computes recall for both engines the
+same way. Requires `pip install faiss-cpu numpy` (and `threadpoolctl` to report the BLAS kernel).
+FAISS keeps its defaults except the thread count; vpr starts it with
+GLIBC_TUNABLES=glibc.malloc.hugetlb=1 so its vectors sit on transparent huge pages as vpr's do.
 """
 import json
+import os
 import sys
 import time
 
 import numpy as np
 import faiss
+
+
+def reference_info():
+    """What a reader needs to judge the comparison: build, SIMD level, threads, BLAS kernel."""
+    info = {
+        "faiss_version": faiss.__version__,
+        "compile_options": faiss.get_compile_options(),
+        "omp_max_threads": faiss.omp_get_max_threads(),
+        "blas_threshold": faiss.cvar.distance_compute_blas_threshold,
+        "glibc_tunables": os.environ.get("GLIBC_TUNABLES", ""),
+    }
+    try:
+        import threadpoolctl
+        info["blas"] = [
+            {k: p.get(k) for k in ("internal_api", "version", "architecture", "threading_layer", "num_threads", "filepath")}
+            for p in threadpoolctl.threadpool_info()
+        ]
+    except ImportError:
+        info["blas"] = "threadpoolctl not installed"
+    return info
 
 
 def time_batch1(index, q, k, min_time, min_queries):
@@ -58,7 +82,7 @@ def main():
                          "build_s": build, "qps_batch1": qps1, "qps_batch": qpsb,
                          "ids": f"ids_{i}.npy", "faiss_version": faiss.__version__})
         del index
-    json.dump(rows, open(f"{d}/faiss_results.json", "w"), indent=1)
+    json.dump({"reference": reference_info(), "rows": rows}, open(f"{d}/faiss_results.json", "w"), indent=1)
 
 
 if __name__ == "__main__":

@@ -1,5 +1,5 @@
 //! `vpr bench`: every benchmark of vpr beside the reference a user would pick instead (FAISS,
-//! numpy / scikit-learn, ONNX Runtime), run in one process so both sides see the same machine,
+//! numpy / scikit-learn, ONNX Runtime, OpenCV), run in one process so both sides see the same machine,
 //! printed as tables with ratios. The Python sides are embedded scripts ([`scripts`]).
 
 pub mod backbone;
@@ -8,6 +8,7 @@ pub mod query;
 pub mod scale;
 pub mod scripts;
 pub mod search;
+pub mod verify;
 
 use anyhow::Result;
 use clap::{Args, Subcommand};
@@ -25,6 +26,8 @@ pub enum BenchCmd {
     Search(query::BenchSearchArgs),
     /// One photo from file to ranked places (decode, CNN, pooling, search), per stage.
     Query(query::BenchQueryArgs),
+    /// Geometric verification (RANSAC fits, one match-and-verify, a 100-candidate re-rank) beside OpenCV.
+    Verify(verify::BenchVerifyArgs),
     /// Peak memory and wall time of training, evaluating and indexing against database size.
     Scale(scale::ScaleArgs),
 }
@@ -65,6 +68,7 @@ pub fn run(home: &Path, cmd: BenchCmd) -> Result<()> {
         BenchCmd::Search(a) => query::search(a),
         BenchCmd::Query(a) => query::query(home, a),
         BenchCmd::Scale(a) => scale::scale(a),
+        BenchCmd::Verify(a) => verify::verify_bench(a),
         BenchCmd::Kmeans(a) => {
             let cfg = kmeans_pca::KMeansBenchConfig {
                 n_points: a.points,

@@ -9,6 +9,7 @@ const SCRIPTS: &[(&str, &str)] = &[
     ("faiss_kmeans.py", include_str!("../scripts/faiss_kmeans.py")),
     ("numpy_pca.py", include_str!("../scripts/numpy_pca.py")),
     ("faiss_search.py", include_str!("../scripts/faiss_search.py")),
+    ("opencv_verify.py", include_str!("../scripts/opencv_verify.py")),
 ];
 
 static DIR: OnceLock<tempfile::TempDir> = OnceLock::new();

@@ -283,7 +283,11 @@ fn bench_size(cfg: &BenchConfig, n: usize, d: usize, report: &mut BenchReport) -
         }
     }
     report.rows.extend(vpr_rows);
-    match faiss_side(cfg, n, d, &base, &queries, train, &factories, &truth) {
+    let mut notes = Vec::new();
+    let faiss = faiss_side(cfg, n, d, &base, &queries, train, &factories, &truth, &mut notes);
+    report.notes.extend(notes);
+    report.notes.push(format!("N={n} D={d}: load average after the run: {}", load_average()));
+    match faiss {
         Ok(rows) => report.rows.extend(rows),
         Err(e) => report.notes.push(format!("N={n} D={d}: FAISS not run: {e:#}")),
     }
@@ -295,7 +299,7 @@ fn write_npy_f32(path: &Path, rows: usize, cols: usize, data: &[f32]) -> Result<
 }
 
 #[allow(clippy::too_many_arguments)]
-fn faiss_side(cfg: &BenchConfig, n: usize, d: usize, base: &[f32], queries: &[f32], train: &[f32], factories: &[String], truth: &[Vec<Hit>]) -> Result<Vec<Row>> {
+fn faiss_side(cfg: &BenchConfig, n: usize, d: usize, base: &[f32], queries: &[f32], train: &[f32], factories: &[String], truth: &[Vec<Hit>], notes: &mut Vec<String>) -> Result<Vec<Row>> {
     let python = cfg.python.as_deref().context("no Python interpreter configured")?;
     let probe = std::process::Command::new(python).args(["-c", "import faiss, numpy"]).output();
     match probe {
@@ -317,6 +321,8 @@ fn faiss_side(cfg: &BenchConfig, n: usize, d: usize, base: &[f32], queries: &[f3
         .arg(&cfg.faiss_script)
         .arg(dir.path())
         .env("OMP_NUM_THREADS", cfg.threads.to_string())
+        // vpr's flat storage is on transparent huge pages; give FAISS's allocations the same.
+        .env("GLIBC_TUNABLES", "glibc.malloc.hugetlb=1")
         .output()
         .with_context(|| format!("running {}", cfg.faiss_script.display()))?;
     if !out.status.success() {
@@ -324,7 +330,11 @@ fn faiss_side(cfg: &BenchConfig, n: usize, d: usize, base: &[f32], queries: &[f3
     }
     let res_path = dir.path().join("faiss_results.json");
     let text = std::fs::read_to_string(&res_path).with_context(|| format!("reading {}", res_path.display()))?;
-    let res: Vec<serde_json::Value> = serde_json::from_str(&text).with_context(|| format!("parsing {}", res_path.display()))?;
+    let parsed: serde_json::Value = serde_json::from_str(&text).with_context(|| format!("parsing {}", res_path.display()))?;
+    let res = parsed.get("rows").and_then(|r| r.as_array()).cloned().with_context(|| format!("{}: no rows", res_path.display()))?;
+    if let Some(info) = parsed.get("reference") {
+        notes.push(format!("N={n} D={d}: FAISS reference: {}", describe_reference(info)));
+    }
     let mut rows = Vec::new();
     for r in res {
         let field = |k: &str| r.get(k).and_then(|v| v.as_f64()).with_context(|| format!("{}: missing {k}", res_path.display()));
@@ -351,6 +361,35 @@ fn faiss_side(cfg: &BenchConfig, n: usize, d: usize, base: &[f32], queries: &[f3
         });
     }
     Ok(rows)
+}
+
+/// FAISS's build and threading in one line: version, SIMD level, OpenMP threads, BLAS kernels.
+fn describe_reference(info: &serde_json::Value) -> String {
+    let s = |k: &str| info.get(k).map(|v| v.as_str().map(str::to_string).unwrap_or_else(|| v.to_string())).unwrap_or_else(|| "?".into());
+    let blas = match info.get("blas").and_then(|b| b.as_array()) {
+        Some(libs) => libs
+            .iter()
+            .map(|l| {
+                let f = |k: &str| l.get(k).map(|v| v.as_str().map(str::to_string).unwrap_or_else(|| v.to_string())).unwrap_or_default();
+                format!("{} {} {} ({} threads, {})", f("internal_api"), f("version"), f("architecture"), f("num_threads"), f("threading_layer"))
+            })
+            .collect::<Vec<_>>()
+            .join("; "),
+        None => s("blas"),
+    };
+    format!(
+        "faiss {} [{}], omp threads {}, BLAS above nq x d = {}, {}; libraries: {blas}",
+        s("faiss_version"),
+        s("compile_options").trim(),
+        s("omp_max_threads"),
+        s("blas_threshold"),
+        s("glibc_tunables")
+    )
+}
+
+/// /proc/loadavg's first three fields (other work on the machine skews both engines).
+fn load_average() -> String {
+    std::fs::read_to_string("/proc/loadavg").map(|l| l.split_whitespace().take(3).collect::<Vec<_>>().join(" ")).unwrap_or_else(|_| "unknown".into())
 }
 
 /// The report as a plain-text table, with vpr/FAISS QPS ratios on the vpr rows.

@@ -1,15 +1,17 @@
 //! Exact (brute-force) search: every database vector is scored against every query.
 //!
 //! Exact search is the reference every approximate index is measured against, and at the scale
-//! of one city (10^5 to 10^6 descriptors) it is often fast enough on its own. Scores come from a
-//! blocked matrix product (queries x database block) computed by `gemm`, so the work runs at
-//! matrix-multiply speed rather than one dot product at a time. The database is cut into blocks
-//! whose score tile fits in cache-friendly scratch memory that each thread reuses across calls
-//! (never an N x Q matrix). Large query batches are split across threads by query; small batches
-//! (a single query) are split by database block and the per-block top-k lists are merged.
+//! of one city (10^5 to 10^6 descriptors) it is often fast enough on its own. Inner-product
+//! search (every vpr descriptor is L2-normalised, so this is the common case) runs
+//! [`vpr_linalg::knn`]: a register-tiled kernel that keeps the top-k in the kernel, so no score
+//! matrix is ever written (batches run at ~93% of the FMA peak; single queries stream the
+//! database at memory bandwidth). L2 search uses a blocked `gemm` product per database block with
+//! the squared norms folded in.
 //!
-//! Vectors can be held as f32 or as f16 (half the memory; each block is widened to f32 into
-//! scratch before the product, so scores are exact for the stored f16 values).
+//! Vectors can be held as f32 or as f16 (half the memory and half the bytes a single query has to
+//! read; widened in registers, so scores are exact for the stored f16 values). Vectors added in
+//! memory live in one growing huge-page buffer per kind ([`HugeBuf`]): streaming a database
+//! through 4 KiB pages halves the bandwidth a core gets.
 
 use crate::topk::{Hit, TopK};
 pub use vpr_linalg::gemm::{dot, l2sq, matmul_abt, par_matmul_abt};
@@ -20,6 +22,7 @@ use std::sync::Arc;
 use crate::segfile::SegFile;
 use rayon::prelude::*;
 use std::cell::RefCell;
+use vpr_linalg::knn::{self, HugeBuf};
 
 /// Queries per matrix product: large enough for gemm efficiency, small enough that the
 /// queries x block score tile stays a few MiB.
@@ -37,8 +40,8 @@ thread_local! {
 /// Rows of stored vectors that are contiguous in memory.
 #[derive(Clone)]
 pub enum Chunk {
-    F32(Vec<f32>),
-    F16(Vec<f16>),
+    F32(HugeBuf<f32>),
+    F16(HugeBuf<f16>),
     /// A committed segment file of the index directory, served straight from its memory map
     /// (f16 bits or f32): opening an index copies nothing.
     Mapped { file: Arc<SegFile>, f16: bool },
@@ -179,14 +182,38 @@ impl FlatIndex {
         self.d * if self.is_f16() { 2 } else { 4 } + if self.metric == Metric::L2 { 4 } else { 0 }
     }
 
-    /// Appends row-major vectors (a multiple of `d` values).
+    /// Appends row-major vectors (a multiple of `d` values). Consecutive additions grow one
+    /// in-memory chunk, so an index built batch by batch is searched as one contiguous buffer.
     pub fn add(&mut self, vectors: &[f32]) {
         assert_eq!(vectors.len() % self.d.max(1), 0, "vector data is not a multiple of the dimension");
         if vectors.is_empty() {
             return;
         }
-        let c = if self.f16 { Chunk::F16(vectors.iter().map(|&x| f16::from_f32(x)).collect()) } else { Chunk::F32(vectors.to_vec()) };
-        self.push_chunk(c);
+        let rows = vectors.len() / self.d.max(1);
+        let first = self.len();
+        let grown = match self.chunks.last_mut() {
+            Some(Chunk::F16(buf)) if self.f16 => {
+                buf.extend_from_slice(&vectors.iter().map(|&x| f16::from_f32(x)).collect::<Vec<_>>());
+                true
+            }
+            Some(Chunk::F32(buf)) if !self.f16 => {
+                buf.extend_from_slice(vectors);
+                true
+            }
+            _ => false,
+        };
+        if !grown {
+            let c = if self.f16 { Chunk::F16(HugeBuf::from_slice(&vectors.iter().map(|&x| f16::from_f32(x)).collect::<Vec<_>>())) } else { Chunk::F32(HugeBuf::from_slice(vectors)) };
+            self.push_chunk(c);
+            return;
+        }
+        *self.starts.last_mut().expect("starts is never empty") += rows;
+        if self.metric == Metric::L2 {
+            for i in first..first + rows {
+                let row = self.row_f32(i);
+                self.norms.push(dot(&row, &row));
+            }
+        }
     }
 
     /// Rebuilds an index from stored values (used when loading from disk).
@@ -221,6 +248,9 @@ impl FlatIndex {
         let nq = queries.len().checked_div(d).unwrap_or(0);
         if nq == 0 {
             return Vec::new();
+        }
+        if self.metric == Metric::InnerProduct {
+            return self.search_ip(queries, nq, k);
         }
         let br = self.block_rows();
         // Blocks never cross a chunk: each is one contiguous slice.
@@ -280,6 +310,28 @@ impl FlatIndex {
         out
     }
 
+    /// Inner-product search by the fused kernel, one call per chunk; chunks' lists are merged.
+    fn search_ip(&self, queries: &[f32], nq: usize, k: usize) -> Vec<Vec<Hit>> {
+        let d = self.d;
+        let mut tops = vec![TopK::new(k); nq];
+        for (c, chunk) in self.chunks.iter().enumerate() {
+            let n = self.starts[c + 1] - self.starts[c];
+            let (scores, ids) = match chunk.rows() {
+                Rows::F32(v) => knn::search_ip(queries, nq, v, n, d, k),
+                Rows::F16(v) => knn::search_ip_f16(queries, nq, v, n, d, k),
+            };
+            let first = self.starts[c] as u32;
+            for (q, top) in tops.iter_mut().enumerate() {
+                for (&s, &id) in scores[q * k..(q + 1) * k].iter().zip(&ids[q * k..(q + 1) * k]) {
+                    if id >= 0 {
+                        top.push(s, first + id as u32);
+                    }
+                }
+            }
+        }
+        tops.into_iter().map(TopK::into_sorted).collect()
+    }
+
     /// Scores `queries` against database rows `start..end` and pushes them into `tops`.
     fn scan_block(&self, queries: &[f32], (start, end): (usize, usize), tops: &mut [TopK]) {
         let d = self.d;
@@ -318,9 +370,6 @@ impl FlatIndex {
         });
     }
 }
-
-
-
 
 /// Re-scores a shortlist exactly from full vectors (`vecs`, row-major by id); the best `k`.
 pub fn rerank_exact(q: &[f32], shortlist: &[Hit], vecs: &[f32], d: usize, metric: Metric, k: usize) -> Vec<Hit> {

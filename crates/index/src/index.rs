@@ -287,9 +287,9 @@ impl Index {
         };
         let opt_f32s = |r: &mut Reader| -> Result<Option<Vec<f32>>> { Ok(if r.u64()? == 1 { Some(r.f32s()?) } else { None }) };
         let kind = match (spec.ivf, spec.codec) {
-            (None, Codec::Flat) => Structure::Flat(FlatIndex::from_values(d, metric, Chunk::F32(r.f32s()?))),
+            (None, Codec::Flat) => Structure::Flat(FlatIndex::from_values(d, metric, Chunk::F32(r.f32s()?.into()))),
             (None, Codec::FlatF16) => {
-                Structure::Flat(FlatIndex::from_values(d, metric, Chunk::F16(r.u16s()?.into_iter().map(f16::from_bits).collect())))
+                Structure::Flat(FlatIndex::from_values(d, metric, Chunk::F16(r.u16s()?.into_iter().map(f16::from_bits).collect::<Vec<_>>().into())))
             }
             (None, Codec::Pq { .. }) => {
                 let pq = pq_in(&mut r)?;

@@ -6,6 +6,8 @@
 //! * [`pca`]: PCA / PCA-whitening (covariance, Gram and randomised routes).
 //! * [`kmeans`]: seeded k-means++ + Lloyd with Hamerly pruning; the one k-means behind visual-word
 //!   codebooks (pooling) and coarse / product quantisers (index).
+//! * [`knn`]: exact inner-product k-nearest-neighbour search with the top-k fused into a
+//!   register-tiled kernel (AVX-512 / AVX2 / portable), f32 or f16 databases — flat search.
 //! * [`nearest`]: nearest-centroid assignment of many rows at once.
 //! * [`procrustes`]: transposes and the orthogonal polar factor (OPQ's rotation update).
 //! * [`random`]: seeded sampling (rows, Gaussian matrices).
@@ -14,6 +16,7 @@ pub mod dense;
 pub mod error;
 pub mod gemm;
 pub mod kmeans;
+pub mod knn;
 pub mod nearest;
 pub mod pca;
 pub mod procrustes;
