@@ -13,6 +13,7 @@ methods is a comma-separated subset of
    "n": ..., "d": ..., "results": [{"method": ..., "fit_s": ..., "eigenvalues": [...]}
                                    | {"method": ..., "skipped": "why"}]}
 
+"evr" is the explained-variance ratio of all k components (their variance over the total).
 "eigenvalues" are the variances along the top `n_eig` components
 (denominator n - 1, like sklearn's explained_variance_ and vpr's
 Pca::eigenvalues). Without numpy it prints {"ok": false, "error": ...} and
@@ -72,6 +73,10 @@ def main():
     x = np.ascontiguousarray(np.load(path), dtype=np.float32)
     n, d = x.shape
     blas = blas_info(np)
+    # Total variance (denominator n - 1), in float64 one column block at a time.
+    total_var = 0.0
+    for c in range(0, d, 4096):
+        total_var += float(x[:, c:c + 4096].astype(np.float64).var(axis=0, ddof=1).sum())
     results = []
     for m in methods:
         if m == "numpy":
@@ -92,7 +97,8 @@ def main():
             w = w / max(n - 1, 1)
             fit_s = time.perf_counter() - t0
             del xc, comps
-            results.append({"method": "numpy", "fit_s": fit_s, "eigenvalues": [float(a) for a in w[:n_eig]]})
+            results.append({"method": "numpy", "fit_s": fit_s, "eigenvalues": [float(a) for a in w[:n_eig]],
+                            "evr": float(w.sum() / total_var)})
         elif m in ("sklearn_full", "sklearn_rand"):
             if PCA is None:
                 results.append({"method": m, "skipped": "scikit-learn not installed"})
@@ -103,12 +109,13 @@ def main():
             p.fit(x)
             fit_s = time.perf_counter() - t0
             ev = [float(a) for a in p.explained_variance_[:n_eig]]
+            evr = float(p.explained_variance_.sum() / total_var)
             route = "svd_solver=full"
             if solver == "randomized":
                 # What iterated_power='auto' resolves to (sklearn's rule).
                 q = p.iterated_power if p.iterated_power != "auto" else (7 if k < 0.1 * min(n, d) else 4)
                 route = "svd_solver=randomized l={} q={}".format(k + p.n_oversamples, q)
-            results.append({"method": m, "fit_s": fit_s, "eigenvalues": ev, "route": route})
+            results.append({"method": m, "fit_s": fit_s, "eigenvalues": ev, "evr": evr, "route": route})
         else:
             results.append({"method": m, "skipped": "unknown method"})
     print(json.dumps({"ok": True, "numpy": np.__version__, "sklearn": sk_version, "blas": blas,

@@ -30,7 +30,7 @@ use rayon::prelude::*;
 
 use vpr_linalg::kmeans::{kmeans_plus_plus, Codebook, KMeansConfig};
 use vpr_linalg::par_matmul;
-use vpr_linalg::pca::{Pca, PcaConfig, PcaSolver, EXACT_LIMIT};
+use vpr_linalg::pca::{auto_route, Pca, PcaConfig, PcaSolver};
 
 /// Environment variables removed from the Python subprocesses.
 const BLAS_ENV_REMOVED: [&str; 2] = ["OPENBLAS_CORETYPE", "OPENBLAS_L2_SIZE"];
@@ -506,8 +506,9 @@ pub struct PcaCase {
 /// Parameters of [`pca_bench`].
 #[derive(Debug, Clone, PartialEq)]
 pub struct PcaBenchConfig {
-    /// Shapes to run (default: 20 000 x 1024 -> 256, exact covariance route;
-    /// 10 000 x 10 240 -> 256, VLAD-sized, randomised route).
+    /// Shapes to run (default: 20 000 x 1024 -> 256, the covariance route; 10 000 x 10 240 ->
+    /// 2048, VLAD whitened as in the paper, the Gram route). 10 000 x 215 040 -> 2048 (SPVP) is
+    /// `--cases 10000x215040:2048`: about 25 minutes with numpy beside it.
     pub cases: Vec<PcaCase>,
     /// Latent factors of the generated matrices (default 512).
     pub rank: usize,
@@ -518,8 +519,8 @@ pub struct PcaBenchConfig {
     /// Leading eigenvalues compared between implementations (default 10).
     pub n_eig_check: usize,
     /// The exact Python baselines (numpy `eigh`, sklearn `'full'`) only run
-    /// when `min(n, dim)` is at most this (default 4096): beyond it they take
-    /// minutes.
+    /// when `min(n, dim)` is at most this (default 10 000; numpy's f64 Gram of 10 000 samples
+    /// takes a few minutes, sklearn 'full' longer).
     pub exact_baseline_limit: usize,
     /// Python interpreter (default `python3`).
     pub python: String,
@@ -532,36 +533,30 @@ impl Default for PcaBenchConfig {
         Self {
             cases: vec![
                 PcaCase { n: 20_000, dim: 1024, n_components: 256, solver: PcaSolver::Auto },
-                PcaCase { n: 10_000, dim: 10_240, n_components: 256, solver: PcaSolver::Auto },
+                PcaCase { n: 10_000, dim: 10_240, n_components: 2048, solver: PcaSolver::Auto },
             ],
             rank: 512,
             threads: 0,
             seed: 0,
             n_eig_check: 10,
-            exact_baseline_limit: 4096,
+            exact_baseline_limit: 10_000,
             python: "python3".into(),
             baselines: true,
         }
     }
 }
 
-/// The route [`Pca::fit_with`] takes for `solver` on an `n x d` matrix (the
-/// `Auto` rule of `pca.rs`, repeated here for the table only).
+/// The route [`Pca::fit_with`] takes for `solver` on an `n x d` matrix.
 fn route_name(solver: PcaSolver, n: usize, d: usize, k: usize) -> String {
-    match solver {
-        PcaSolver::Auto => {
-            let m = n.min(d);
-            let oversample = (k / 10).max(10);
-            let exact = m <= EXACT_LIMIT || k + oversample >= m / 2;
-            match (exact, n > d) {
-                (true, true) => "auto: covariance".into(),
-                (true, false) => "auto: gram".into(),
-                (false, _) => format!("auto: randomized l={} q=4", k + oversample),
-            }
-        }
-        PcaSolver::Covariance => "covariance".into(),
-        PcaSolver::Gram => "gram".into(),
+    let name = |s: PcaSolver| match s {
+        PcaSolver::Covariance => "covariance (f32 GEMM blocks, f64 sum)".to_string(),
+        PcaSolver::Gram => "gram (f32 GEMM blocks, f64 sum)".to_string(),
         PcaSolver::Randomized { oversample, power_iters } => format!("randomized l={} q={power_iters}", k + oversample),
+        PcaSolver::Auto => "auto".to_string(),
+    };
+    match solver {
+        PcaSolver::Auto => format!("auto: {}", name(auto_route(n, d, k))),
+        s => name(s),
     }
 }
 
@@ -586,7 +581,7 @@ pub fn pca_bench(cfg: &PcaBenchConfig) -> Result<String> {
     let pool = thread_pool(threads)?;
     let load_before = load_average();
     let neig = cfg.n_eig_check.max(1);
-    let mut table = Table::new(&["case", "implementation", "route", "fit s", "vpr / this", &format!("top-{neig} eig rel diff")]);
+    let mut table = Table::new(&["case", "implementation", "route", "fit s", "vpr / this", "explained var.", "vpr - this", &format!("top-{neig} eig rel diff")]);
     table.left = 3;
     let mut notes: Vec<String> = Vec::new();
     let mut blas: Option<String> = None;
@@ -601,12 +596,15 @@ pub fn pca_bench(cfg: &PcaBenchConfig) -> Result<String> {
             Ok((t.elapsed().as_secs_f64(), p))
         })?;
         let ours: Vec<f64> = pca.eigenvalues.iter().take(neig).map(|&v| f64::from(v)).collect();
+        let our_evr = pca.explained_variance_ratio;
         table.row(vec![
             label.clone(),
             "vpr".into(),
             route_name(case.solver, n, d, k),
             fmt_s(fit_s),
             "1.00x".into(),
+            format!("{our_evr:.6}"),
+            "".into(),
             "".into(),
         ]);
         if !cfg.baselines {
@@ -649,19 +647,22 @@ pub fn pca_bench(cfg: &PcaBenchConfig) -> Result<String> {
                         other => (other, ""),
                     };
                     if let Some(why) = r["skipped"].as_str() {
-                        table.row(vec![label.clone(), name.into(), route.into(), "not run".into(), "".into(), why.into()]);
+                        table.row(vec![label.clone(), name.into(), route.into(), "not run".into(), "".into(), "".into(), "".into(), why.into()]);
                         continue;
                     }
                     let their_s = r["fit_s"].as_f64().unwrap_or(f64::NAN);
                     let theirs: Vec<f64> =
                         r["eigenvalues"].as_array().into_iter().flatten().filter_map(|e| e.as_f64()).collect();
                     let route = r["route"].as_str().unwrap_or(route);
+                    let their_evr = r["evr"].as_f64();
                     table.row(vec![
                         label.clone(),
                         name.into(),
                         route.into(),
                         fmt_s(their_s),
                         fmt_ratio(Some(fit_s / their_s)),
+                        their_evr.map_or("-".into(), |e| format!("{e:.6}")),
+                        their_evr.map_or("-".into(), |e| format!("{:+.1e}", our_evr - e)),
                         max_rel_diff(&ours, &theirs).map(|r| format!("{r:.2e}")).unwrap_or_else(|| "-".into()),
                     ]);
                 }
@@ -674,7 +675,7 @@ pub fn pca_bench(cfg: &PcaBenchConfig) -> Result<String> {
                 }
             }
             PyOutcome::Unavailable(why) => {
-                table.row(vec![label.clone(), "numpy/sklearn".into(), "".into(), "not run".into(), "".into(), "".into()]);
+                table.row(vec![label.clone(), "numpy/sklearn".into(), "".into(), "not run".into(), "".into(), "".into(), "".into(), "".into()]);
                 notes.push(format!(
                     "{label}: Python baselines not run: {why}. (`pip install numpy scikit-learn` to compare; script {}.)",
                     script("numpy_pca.py").display()
@@ -692,6 +693,7 @@ pub fn pca_bench(cfg: &PcaBenchConfig) -> Result<String> {
     let _ = writeln!(
         out,
         "Data: rank-{} factors with strengths (1+i)^-0.6 plus 5% isotropic noise, rows L2-normalised, seed {}. \
+         explained var. = variance of all k components over the total (vpr - this > 0: vpr keeps more). \
          eig rel diff = max over the top {neig} of |vpr - this| / this (variances, denominator n - 1). vpr threads: {threads}. \
          Load average before/after: {load_before} / {}.",
         cfg.rank,

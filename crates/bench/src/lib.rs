@@ -59,6 +59,26 @@ pub struct PcaArgs {
     /// Skip the numpy / scikit-learn side.
     #[arg(long)]
     no_baselines: bool,
+    /// Shapes as NxD:K, comma-separated (default 20000x1024:256,10000x10240:2048; the paper's
+    /// SPVP is 10000x215040:2048).
+    #[arg(long, value_delimiter = ',')]
+    cases: Vec<String>,
+    /// Python with numpy and scikit-learn.
+    #[arg(long, default_value = "python3")]
+    python: String,
+}
+
+/// `NxD:K` -> a PCA case on the automatic route.
+fn parse_pca_case(s: &str) -> Result<kmeans_pca::PcaCase> {
+    let bad = || anyhow::anyhow!("bad PCA case {s:?}: expected NxD:K, e.g. 10000x10240:2048");
+    let (shape, k) = s.trim().split_once(':').ok_or_else(bad)?;
+    let (n, d) = shape.split_once('x').ok_or_else(bad)?;
+    Ok(kmeans_pca::PcaCase {
+        n: n.parse().map_err(|_| bad())?,
+        dim: d.parse().map_err(|_| bad())?,
+        n_components: k.parse().map_err(|_| bad())?,
+        solver: vpr_linalg::pca::PcaSolver::Auto,
+    })
 }
 
 
@@ -83,7 +103,10 @@ pub fn run(home: &Path, cmd: BenchCmd) -> Result<()> {
             Ok(())
         }
         BenchCmd::Pca(a) => {
-            let cfg = kmeans_pca::PcaBenchConfig { threads: a.threads, baselines: !a.no_baselines, ..Default::default() };
+            let mut cfg = kmeans_pca::PcaBenchConfig { threads: a.threads, baselines: !a.no_baselines, python: a.python, ..Default::default() };
+            if !a.cases.is_empty() {
+                cfg.cases = a.cases.iter().map(|c| parse_pca_case(c)).collect::<Result<_>>()?;
+            }
             println!("{}", kmeans_pca::pca_bench(&cfg)?);
             Ok(())
         }

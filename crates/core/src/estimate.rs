@@ -7,7 +7,8 @@ use serde::{Deserialize, Serialize};
 pub struct Estimate {
     pub lat: f64,
     pub lon: f64,
-    /// About two standard deviations of the supporting matches around the estimate (metres).
+    /// Credible radius (metres): the circle around the estimate that holds the configured share
+    /// (default 90 %) of the matches' weight, so the truth lies inside about that often.
     pub radius_m: f64,
     /// Share of the total score weight that the supporting matches hold, in (0, 1].
     pub confidence: f64,

@@ -5,9 +5,24 @@
 //! same street corner), so the estimate is the *strongest spatial cluster* of the top-K: every
 //! candidate seeds a cluster of the candidates within `cluster_radius_m`, clusters are weighted by
 //! the softmax of their members' scores, and the heaviest wins. Its score-weighted centroid is
-//! the estimate, its spread the uncertainty radius, and its share of the total weight the
-//! confidence. When the database views carry a camera heading, the query's heading is the
-//! circular weighted mean of the winning cluster's headings (the query looks where they look).
+//! the estimate and its share of the total weight the confidence. When the database views carry
+//! a camera heading, the query's heading is the circular weighted mean of the winning cluster's
+//! headings (the query looks where they look).
+//!
+//! Scores are made scale-free before the softmax: each candidate's gap to the best score is
+//! measured in units of the spread of the top-K scores (best minus median). Raw cosine
+//! similarities differ by orders of magnitude between pipelines (a whitened 2048-D SPVP, an
+//! unreduced 215,040-D one, GeM, re-ranked lists whose verified candidates jump ahead), so one
+//! temperature on raw scores is too sharp for some and too flat for others; on the normalised
+//! gaps one temperature behaves alike across them (measured on street-level Street View: the
+//! estimate beats top-1's median error for every pipeline, where raw-score weighting was worse
+//! than top-1 for most).
+//!
+//! The radius is a credible radius: the smallest circle around the estimate that holds
+//! `coverage` of the softmax weight, each candidate counted as a disc of `min_radius_m` (the
+//! database spacing bounds precision). When the top-K agree it is a few metres; when a rival
+//! place holds real weight it grows to include it, so the truth lies inside about `coverage` of
+//! the time instead of only when the first cluster is right.
 
 use serde::{Deserialize, Serialize};
 
@@ -29,18 +44,29 @@ pub struct EstimateConfig {
     /// Candidates within this distance of a seed vote for the same place (metres). 25 m is the
     /// usual "correct place" threshold of VPR benchmarks.
     pub cluster_radius_m: f64,
-    /// Softmax temperature on scores. Cosine similarities of the top matches differ by a few
-    /// hundredths, so a small temperature lets a clearly better match outweigh several weak ones.
+    /// Softmax temperature on normalised score gaps: a candidate whose score is one spread
+    /// (best minus median of the top-K) below the best weighs `exp(-1 / temperature)` of it.
     pub temperature: f32,
     /// The radius never goes below this (metres): the database grid spacing bounds precision.
     pub min_radius_m: f64,
     /// At most this many candidates (the best-scored) are used.
     pub top_k: usize,
+    /// Share of the weight the reported radius holds (the truth should lie inside about this
+    /// often).
+    #[serde(default = "default_coverage")]
+    pub coverage: f64,
+}
+
+fn default_coverage() -> f64 {
+    0.9
 }
 
 impl Default for EstimateConfig {
+    /// Temperature 0.2 and coverage 0.9 were chosen on leave-one-out Street View (Cambridge,
+    /// 2,048 views; MOP, VLAD, SPVP, SPoC, GeM): estimate median 0.84-0.96x top-1's, truth inside
+    /// the radius 83-93 % (higher for the better pipelines).
     fn default() -> Self {
-        Self { cluster_radius_m: 25.0, temperature: 0.05, min_radius_m: 5.0, top_k: 20 }
+        Self { cluster_radius_m: 25.0, temperature: 0.2, min_radius_m: 5.0, top_k: 20, coverage: default_coverage() }
     }
 }
 
@@ -55,9 +81,14 @@ pub fn estimate_position(cands: &[Candidate], cfg: &EstimateConfig) -> Option<Es
     let mut ranked: Vec<usize> = (0..cands.len()).filter(|&i| cands[i].score.is_finite()).collect();
     ranked.sort_by(|&a, &b| cands[b].score.total_cmp(&cands[a].score).then(a.cmp(&b)));
     ranked.truncate(cfg.top_k.max(1));
-    let top_score = cands[*ranked.first()?].score;
-    let t = if cfg.temperature > 0.0 { cfg.temperature } else { 1.0 };
-    let w = |i: usize| (((cands[i].score - top_score) / t) as f64).exp();
+    let top_score = f64::from(cands[*ranked.first()?].score);
+    let mut sorted: Vec<f64> = ranked.iter().map(|&i| f64::from(cands[i].score)).collect();
+    sorted.sort_by(f64::total_cmp);
+    let median = sorted[sorted.len() / 2];
+    // Gaps in units of the top-K spread; a list of equal scores weighs every candidate alike.
+    let spread = (top_score - median).max(1e-9 * top_score.abs().max(1.0));
+    let t = if cfg.temperature > 0.0 { f64::from(cfg.temperature) } else { 1.0 };
+    let w = |i: usize| ((f64::from(cands[i].score) - top_score) / (spread * t)).exp();
     let total: f64 = ranked.iter().map(|&i| w(i)).sum();
     let placed = |c: &Candidate| c.lat.is_finite() && c.lon.is_finite() && c.lat.abs() <= 90.0 && c.lon.abs() <= 180.0;
     let order: Vec<usize> = ranked.iter().copied().filter(|&i| placed(&cands[i])).collect();
@@ -104,7 +135,20 @@ pub fn estimate_position(cands: &[Candidate], cfg: &EstimateConfig) -> Option<Es
     }
     ex /= cw;
     ey /= cw;
-    let var: f64 = members.iter().map(|&j| weight[j] * ((xy[j].0 - ex).powi(2) + (xy[j].1 - ey).powi(2))).sum::<f64>() / cw;
+    // Credible radius: grow a circle around the estimate until it holds `coverage` of all the
+    // weight (unlocated candidates count but can never be inside, which widens it).
+    let mut reach: Vec<(f64, f64)> = (0..order.len()).map(|j| (((xy[j].0 - ex).powi(2) + (xy[j].1 - ey).powi(2)).sqrt() + cfg.min_radius_m, weight[j])).collect();
+    reach.sort_by(|a, b| a.0.total_cmp(&b.0));
+    let goal = cfg.coverage.clamp(0.0, 1.0) * total;
+    let mut held = 0.0;
+    let mut radius = reach.last().map_or(cfg.min_radius_m, |r| r.0);
+    for &(r, wj) in &reach {
+        held += wj;
+        if held >= goal * (1.0 - 1e-12) {
+            radius = r;
+            break;
+        }
+    }
     let lat = lat0 + (ey / EARTH_MEAN_RADIUS_M).to_degrees();
     let mut lon = lon0 + (ex / (EARTH_MEAN_RADIUS_M * cos0)).to_degrees();
     if lon > 180.0 {
@@ -125,7 +169,7 @@ pub fn estimate_position(cands: &[Candidate], cfg: &EstimateConfig) -> Option<Es
     Some(Estimate {
         lat,
         lon,
-        radius_m: (2.0 * var.sqrt()).max(cfg.min_radius_m),
+        radius_m: radius.max(cfg.min_radius_m),
         confidence: (cw / total).clamp(0.0, 1.0),
         heading_deg,
         support: members.len(),
@@ -153,20 +197,28 @@ mod tests {
     #[test]
     fn agreeing_cluster_beats_a_lone_better_outlier() {
         // Top-1 is an outlier 1 km away; ranks 2-5 agree on one corner.
-        let cands = vec![
+        let mut cands = vec![
             c(LAT + 0.009, LON, 0.80, None),
             c(LAT, LON, 0.79, Some(90.0)),
             c(LAT + 0.0001, LON, 0.78, Some(80.0)),
             c(LAT, LON + 0.0001, 0.78, Some(100.0)),
             c(LAT - 0.0001, LON, 0.77, None),
         ];
+        // The rest of a top-20: weaker matches scattered over the city.
+        for i in 0..15 {
+            cands.push(c(LAT + 0.003 * (i as f64 - 7.0), LON - 0.004 * (i % 4) as f64, 0.62 - 0.005 * i as f32, None));
+        }
         let e = estimate_position(&cands, &EstimateConfig::default()).unwrap();
         assert_eq!(e.support, 4);
         assert_eq!(e.members[0], 1);
         assert!(!e.members.contains(&0));
         assert!(error_m(&e, LAT, LON) < 10.0, "{e:?}");
-        assert!(e.confidence > 0.6 && e.confidence < 1.0, "{e:?}");
-        assert!(e.radius_m >= 5.0 && e.radius_m < 30.0, "{e:?}");
+        assert!(e.confidence > 0.5 && e.confidence < 1.0, "{e:?}");
+        // The outlier keeps real weight, so a 90 % radius must reach it: that is what makes the
+        // radius honest when the cluster is wrong.
+        assert!(e.radius_m > 900.0 && e.radius_m < 1100.0, "{e:?}");
+        let loose = estimate_position(&cands, &EstimateConfig { coverage: 0.5, ..Default::default() }).unwrap();
+        assert!(loose.radius_m >= 5.0 && loose.radius_m < 30.0, "{loose:?}");
         assert!((e.heading_deg.unwrap() - 90.0).abs() < 5.0, "{e:?}");
     }
 
@@ -177,7 +229,7 @@ mod tests {
         assert_eq!(e.members, vec![0]);
         assert_eq!((e.lat, e.lon), (LAT, LON));
         assert_eq!(e.radius_m, 5.0);
-        assert!(e.confidence > 0.99);
+        assert!(e.confidence > 0.98, "{e:?}");
     }
 
     #[test]

@@ -14,6 +14,7 @@ pub mod local;
 pub mod methods;
 pub mod model;
 pub mod pipeline;
+pub mod pooled;
 pub mod train;
 
 pub use error::{PoolError, Result};

@@ -40,6 +40,9 @@ pub struct TrainingSummary {
     pub reduction_samples: usize,
     pub reduction_dim_requested: usize,
     pub reduction_dim_used: usize,
+    /// Share of the training vectors' variance the descriptor PCA keeps.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub reduction_explained_variance: Option<f64>,
     pub seconds: f64,
 }
 
@@ -248,6 +251,7 @@ impl Model {
             let t = st.tensor(name).with_context(|| format!("model lacks array {name}"))?;
             Ok((t.shape().to_vec(), t.data().chunks_exact(4).map(|c| f32::from_le_bytes(c.try_into().unwrap())).collect()))
         };
+        let spec_whitening = header.pipeline.reduction.whitening();
         let pca = |name: &str| -> Result<Pca> {
             let (whiten, whiten_eps) = *header.pcas.get(name).ok_or_else(|| anyhow!("model lacks PCA {name}"))?;
             let (_, mean) = get(&format!("{name}.mean"))?;
@@ -259,6 +263,9 @@ impl Model {
                 eigenvalues: Array1::from(eig),
                 whiten,
                 whiten_eps,
+                // The power is part of the pipeline (pca-w(D;p=P)); only the reduction whitens.
+                whiten_power: if name.starts_with("reduction") && spec_whitening > 0.0 { spec_whitening } else { 1.0 },
+                explained_variance_ratio: 0.0,
             })
         };
         let spec = &header.pipeline;

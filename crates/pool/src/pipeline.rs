@@ -13,8 +13,9 @@
 //!   they are, what MAC/SPoC/GeM expect);
 //! * pooling: any [`PoolingMethod`] (`spvp(1,2,4)`, `vlad`, `gem(p=3)`, ...), with the codebook size
 //!   `k=` inside its parentheses for the methods that use a codebook;
-//! * reduction: `none`, `pca(D)`, `pca-w(D)` (whitened), and for SPVP `patch-pca(D)` /
-//!   `patch-pca-w(D)` (one PCA per pyramid patch, D each, as in the paper).
+//! * reduction: `none`, `pca(D)`, `pca-w(D)` (whitened), `pca-w(D;p=0.5)` (whitening power p:
+//!   coordinates scaled by eigenvalue^(-p/2)), and for SPVP `patch-pca(D)` / `patch-pca-w(D)`
+//!   (one PCA per pyramid patch, D each, as in the paper).
 //!
 //! A bare name picks a named preset ([`PRESETS`], as hloc names its configurations); a preset
 //! name with a pooling term's arguments (`spvp(1,2;k=64)`, `vlad(k=16)`) keeps the preset's other
@@ -43,11 +44,30 @@ pub enum LocalTransform {
 }
 
 /// Dimension reduction of the pooled vector.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub enum Reduction {
     None,
-    Pca { dim: usize, whiten: bool },
-    PatchPca { dim: usize, whiten: bool },
+    /// `whiten` is the whitening power: 0 plain PCA, 1 full whitening, 0.5 square-root.
+    Pca { dim: usize, whiten: f32 },
+    PatchPca { dim: usize, whiten: f32 },
+}
+
+impl Reduction {
+    /// The output dimension asked for, if any.
+    pub fn dim(&self) -> Option<usize> {
+        match *self {
+            Reduction::None => None,
+            Reduction::Pca { dim, .. } | Reduction::PatchPca { dim, .. } => Some(dim),
+        }
+    }
+
+    /// The whitening power (0 when not whitening or not reducing).
+    pub fn whitening(&self) -> f32 {
+        match *self {
+            Reduction::None => 0.0,
+            Reduction::Pca { whiten, .. } | Reduction::PatchPca { whiten, .. } => whiten,
+        }
+    }
 }
 
 /// A whole pipeline: image -> local features -> pooled -> reduced descriptor. It serialises as
@@ -221,14 +241,46 @@ fn parse_reduction(s: &str, input: &str) -> Result<Reduction> {
         return Ok(Reduction::None);
     }
     let (name, arg) = s.split_once('(').ok_or_else(|| perr(input, format!("bad reduction {s:?}")))?;
-    let dim: usize = arg.trim_end_matches(')').trim().parse().map_err(|_| perr(input, format!("bad reduction dimension in {s:?}")))?;
+    let mut args = arg.trim_end_matches(')').split(';').map(str::trim);
+    let dim: usize = args.next().unwrap_or("").parse().map_err(|_| perr(input, format!("bad reduction dimension in {s:?}")))?;
+    let mut power = None;
+    for a in args {
+        match a.split_once('=') {
+            Some(("p", v)) => {
+                let p: f32 = v.trim().parse().map_err(|_| perr(input, format!("bad whitening power in {s:?}")))?;
+                if !(p > 0.0 && p <= 1.0) {
+                    return Err(perr(input, format!("the whitening power p must be in (0, 1], got {p} in {s:?}")));
+                }
+                power = Some(p);
+            }
+            _ => return Err(perr(input, format!("unknown reduction argument {a:?} in {s:?} (pca-w(D;p=0.5) sets the whitening power)"))),
+        }
+    }
+    let whitened = |w: bool| -> Result<f32> {
+        match (w, power) {
+            (true, p) => Ok(p.unwrap_or(1.0)),
+            (false, None) => Ok(0.0),
+            (false, Some(_)) => Err(perr(input, format!("a whitening power needs a whitening reduction (pca-w, patch-pca-w) in {s:?}"))),
+        }
+    };
     Ok(match name.trim() {
-        "pca" => Reduction::Pca { dim, whiten: false },
-        "pca-w" => Reduction::Pca { dim, whiten: true },
-        "patch-pca" => Reduction::PatchPca { dim, whiten: false },
-        "patch-pca-w" => Reduction::PatchPca { dim, whiten: true },
+        "pca" => Reduction::Pca { dim, whiten: whitened(false)? },
+        "pca-w" => Reduction::Pca { dim, whiten: whitened(true)? },
+        "patch-pca" => Reduction::PatchPca { dim, whiten: whitened(false)? },
+        "patch-pca-w" => Reduction::PatchPca { dim, whiten: whitened(true)? },
         other => return Err(perr(input, format!("unknown reduction {other:?} (none, pca, pca-w, patch-pca, patch-pca-w)"))),
     })
+}
+
+/// `pca(D)`, `pca-w(D)` or `pca-w(D;p=P)` (and the patch- forms).
+fn format_reduction(name: &str, dim: usize, whiten: f32) -> String {
+    if whiten == 0.0 {
+        format!("{name}({dim})")
+    } else if whiten == 1.0 {
+        format!("{name}-w({dim})")
+    } else {
+        format!("{name}-w({dim};p={whiten})")
+    }
 }
 
 impl FromStr for PipelineSpec {
@@ -307,8 +359,8 @@ impl fmt::Display for PipelineSpec {
         };
         let red = match self.reduction {
             Reduction::None => "none".into(),
-            Reduction::Pca { dim, whiten } => format!("{}({dim})", if whiten { "pca-w" } else { "pca" }),
-            Reduction::PatchPca { dim, whiten } => format!("{}({dim})", if whiten { "patch-pca-w" } else { "patch-pca" }),
+            Reduction::Pca { dim, whiten } => format_reduction("pca", dim, whiten),
+            Reduction::PatchPca { dim, whiten } => format_reduction("patch-pca", dim, whiten),
         };
         write!(f, "{}/{layer}/{sel}/{local} | {pooling} | {red}", self.backbone)
     }
@@ -326,6 +378,7 @@ mod tests {
             "xfeat/kp/top1000/pca40 | vlad(k=64) | pca(256)",
             "xfeat/s8/top500/l2 | mop(1,2,4;k=128) | pca-w(512)",
             "effnet-lite0/s16/top1000/pca40 | spvp(1,2;k=256) | patch-pca-w(256)",
+            "effnet-lite0/s16/top1000/pca40 | spvp(1,2;k=256) | pca-w(1024;p=0.5)",
         ] {
             let p: PipelineSpec = s.parse().unwrap();
             assert_eq!(p.to_string(), s);
@@ -366,6 +419,9 @@ mod tests {
             "xfeat/s16/top10/pca40 | vlad | none",
             "effnet-lite0/s16/top10/pca40 | gem | patch-pca(64)",
             "effnet-lite0/s16/topX/pca40 | vlad | none",
+            "effnet-lite0/s16/top10/pca40 | vlad | pca(64;p=0.5)",
+            "effnet-lite0/s16/top10/pca40 | vlad | pca-w(64;p=0)",
+            "effnet-lite0/s16/top10/pca40 | vlad | pca-w(64;q=1)",
             "effnet-lite0 | vlad",
             "nonsense",
         ] {

@@ -18,10 +18,11 @@
 
 use crate::local::{l2_normalize_rows, LocalFeatures};
 use crate::methods::{Idf, PoolingMethod, PyramidLayout, SpvpPca};
+use crate::pooled::PooledMatrix;
+use ndarray::Array2;
 use crate::model::{apply_local, pool_one, Model, ModelHeader, ReductionModel, TrainingSummary, FORMAT_VERSION};
 use crate::pipeline::{LocalTransform, PipelineSpec, Reduction};
 use anyhow::{anyhow, bail, Context, Result};
-use ndarray::Array2;
 use rand::seq::index;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -98,6 +99,27 @@ pub enum TrainEvent<'a> {
 }
 
 /// A seeded sample of `k` of `0..n`, in increasing order (all of them when `k >= n`).
+/// Peak bytes of the descriptor-PCA stage for `n` training vectors of dimension `d` reduced to
+/// `k`: the pooled matrix (f16 when wide, see [`PooledMatrix`]) plus the solver's working set —
+/// the Gram (`n x n`, f64 and an f32 copy) or covariance (`d x d`) matrix, one column block and
+/// the `k x d` components.
+pub fn reduction_bytes(n: usize, d: usize, k: usize, per_patch: bool) -> u64 {
+    let (n64, d64, k64) = (n as u64, d as u64, k.min(n).min(d) as u64);
+    let storage = n64 * d64 * PooledMatrix::bytes_per_value(n, d);
+    if per_patch {
+        // One patch at a time: its rows as f32 plus that PCA's working set.
+        return storage + n64 * 10_240 * 4 * 2 + 12 * n64.min(10_240).pow(2);
+    }
+    let m = n64.min(d64);
+    let block = n64 * 4096.min(d64) * 4;
+    storage + 12 * m * m + block + k64 * d64 * 4
+}
+
+/// The PCA configuration of a reduction with whitening power `whiten` (0: none).
+fn pca_config(dim: usize, whiten: f32, seed: u64) -> PcaConfig {
+    PcaConfig { whiten_power: if whiten > 0.0 { whiten } else { 1.0 }, ..PcaConfig::new(dim, whiten > 0.0, seed) }
+}
+
 pub fn sample_indices(n: usize, k: usize, seed: u64) -> Vec<usize> {
     if k >= n {
         return (0..n).collect();
@@ -272,10 +294,8 @@ pub fn train(
     let mut output_dim = None;
     if let Reduction::Pca { dim: want, whiten } | Reduction::PatchPca { dim: want, whiten } = spec.reduction {
         let d = pooled_dim(&source.get(ids[0])?)?;
-        // The pooled matrix, plus the PCA's centred copy and its Gram / covariance products.
-        let pca_side = (n.min(d) as u64).pow(2) * 8 + (want.min(n).min(d) * d) as u64 * 4;
-        let need = 2 * (n * d) as u64 * 4 + pca_side;
-        let fits = ((cfg.memory.bytes.saturating_sub(pca_side)) / (2 * d as u64 * 4)).max(1);
+        let need = reduction_bytes(n, d, want, matches!(spec.reduction, Reduction::PatchPca { .. }));
+        let fits = (1..=n).rev().step_by((n / 64).max(1)).find(|&m| reduction_bytes(m, d, want, false) <= cfg.memory.bytes).unwrap_or(1);
         cfg.memory
             .check(
                 &format!("descriptor PCA ({n} training vectors of {d} dimensions)"),
@@ -284,7 +304,7 @@ pub fn train(
             )
             .map_err(anyhow::Error::msg)?;
         on(TrainEvent::Stage { name: "descriptor PCA: pooling", items: n });
-        let mut m = Array2::<f32>::zeros((n, d));
+        let mut m = PooledMatrix::zeros(n, d);
         for_each_batch(source, &ids, cfg.batch, on, |first, feats| {
             let rows: Vec<Vec<f32>> = feats
                 .par_iter()
@@ -294,30 +314,34 @@ pub fn train(
                 })
                 .collect::<Result<_>>()?;
             for (j, v) in rows.iter().enumerate() {
-                m.row_mut(first + j).assign(&ndarray::ArrayView1::from(v.as_slice()));
+                m.set_row(first + j, v);
             }
             Ok(())
         })?;
         summary.reduction_samples = n;
         summary.reduction_dim_requested = want;
         on(TrainEvent::Stage { name: "descriptor PCA: fitting", items: 0 });
+        // Centred, n vectors span at most n - 1 directions: with fewer training images than the
+        // requested dimension the model keeps n - 1 and records it (a component without variance
+        // would only carry noise, amplified by whitening).
+        let most = n.saturating_sub(1).max(1);
         if let Reduction::PatchPca { .. } = spec.reduction {
             let PoolingMethod::Spvp { levels, .. } = &spec.pooling else { bail!("patch PCA applies to SPVP only") };
             let cb = codebook.as_ref().ok_or_else(|| anyhow!("SPVP without codebook"))?;
             let layout = PyramidLayout::new(levels, cb.k(), cb.dim())?;
-            // A patch's PCA can have at most as many components as it has non-empty samples.
-            let used = want.min(n).min(layout.block_dim());
-            let sp = SpvpPca::fit_per_patch(m.view(), &layout, &PcaConfig::new(used, whiten, cfg.seed))?;
+            let used = want.min(most).min(layout.block_dim());
+            let bd = layout.block_dim();
+            let sp = SpvpPca::fit_per_patch_blocks(n, &layout, &pca_config(used, whiten, cfg.seed), &|i, q| m.block(i, q * bd, (q + 1) * bd))?;
             summary.reduction_dim_used = used;
             output_dim = Some(sp.output_dim());
             reduction = Some(ReductionModel::Patch(sp));
         } else {
-            // PCA on n vectors has at most n meaningful components; with fewer training images
-            // than the requested dimension the model keeps n and records it.
-            let used = want.min(n).min(d);
-            let p = Pca::fit_with(m.view(), &PcaConfig::new(used, whiten, cfg.seed))
-                .with_context(|| format!("PCA of {n} x {d} to {used} ({})", human_bytes((n * d * 4) as u64)))?;
+            let used = want.min(most).min(d);
+            let p = m
+                .fit_pca(&pca_config(used, whiten, cfg.seed))
+                .with_context(|| format!("PCA of {n} x {d} to {used} ({} as {})", human_bytes((n * d) as u64 * PooledMatrix::bytes_per_value(n, d)), if PooledMatrix::bytes_per_value(n, d) == 2 { "f16" } else { "f32" }))?;
             summary.reduction_dim_used = used;
+            summary.reduction_explained_variance = Some(p.explained_variance_ratio);
             output_dim = Some(p.dim_out());
             reduction = Some(ReductionModel::Pca(p));
         }

@@ -110,9 +110,13 @@ pub struct EvalArgs {
     /// Position estimate: matches within this many metres vote for the same place.
     #[arg(long, default_value_t = vpr_geo::EstimateConfig::default().cluster_radius_m)]
     estimate_cluster_m: f64,
-    /// Position estimate: softmax temperature on the match scores.
+    /// Position estimate: softmax temperature on the match scores' gaps to the best, in units of
+    /// the top-K spread (best minus median).
     #[arg(long, default_value_t = vpr_geo::EstimateConfig::default().temperature)]
     estimate_temperature: f32,
+    /// Position estimate: share of the matches' weight the reported radius holds.
+    #[arg(long, default_value_t = vpr_geo::EstimateConfig::default().coverage)]
+    estimate_coverage: f64,
     /// Run every pipeline again even if the report folder holds its finished results.
     #[arg(long)]
     rerun: bool,
@@ -454,6 +458,7 @@ pub fn run(home: &Path, a: EvalArgs) -> Result<()> {
             top_k: a.estimate_top_k,
             cluster_radius_m: a.estimate_cluster_m,
             temperature: a.estimate_temperature,
+            coverage: a.estimate_coverage,
             ..Default::default()
         },
     };

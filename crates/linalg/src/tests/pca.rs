@@ -129,6 +129,14 @@ fn whitening_and_determinism() {
     let abs = Pca::fit_with(x.view(), &PcaConfig { whiten_eps: WhitenEps::Absolute(0.5), ..PcaConfig::new(2, true, 0) })
         .expect("abs eps");
     assert_eq!(abs.whiten_eps, 0.5);
+    // Square-root whitening: each coordinate's variance becomes sqrt(eigenvalue + eps).
+    let half = Pca::fit_with(x.view(), &PcaConfig { whiten_power: 0.5, ..PcaConfig::new(4, true, 0) }).expect("p = 0.5");
+    let yh = half.transform(x.view()).expect("transform");
+    for i in 0..4 {
+        let var = yh.column(i).iter().map(|v| v * v).sum::<f32>() / (x.nrows() as f32 - 1.0);
+        let want = (half.eigenvalues[i] + half.whiten_eps).sqrt();
+        assert!((var - want).abs() < 1e-3 * want, "component {i}: variance {var}, want {want}");
+    }
 }
 
 /// With 3 samples the centred data has rank 2; asking for 3 components in 10-D

@@ -342,33 +342,38 @@ impl SpvpPca {
     }
 
     /// Non-empty blocks of patch `p` (or of all patches when `p` is `None`)
-    /// as unit-norm rows.
-    fn training_rows(layout: &PyramidLayout, vectors: ArrayView2<f32>, p: Option<usize>) -> Result<ndarray::Array2<f32>> {
+    /// as unit-norm rows; `block(i, q)` is patch `q`'s block of vector `i` of `n`.
+    fn training_rows(layout: &PyramidLayout, n: usize, block: &dyn Fn(usize, usize) -> Vec<f32>, p: Option<usize>) -> Result<ndarray::Array2<f32>> {
         let bd = layout.block_dim();
         let mut rows: Vec<f32> = Vec::new();
-        let mut n = 0;
-        for v in vectors.rows() {
+        let mut kept = 0;
+        for i in 0..n {
             for q in 0..layout.n_patches() {
                 if p.is_some_and(|p| p != q) {
                     continue;
                 }
-                let mut b: Vec<f32> = v.iter().skip(q * bd).take(bd).copied().collect();
+                let mut b = block(i, q);
                 if b.iter().any(|&x| x != 0.0) {
                     l2_normalize(&mut b);
                     rows.extend_from_slice(&b);
-                    n += 1;
+                    kept += 1;
                 }
             }
         }
-        ndarray::Array2::from_shape_vec((n, bd), rows)
+        ndarray::Array2::from_shape_vec((kept, bd), rows)
             .map_err(|e| PoolError::InvalidArgument(format!("internal: packing PCA training rows: {e}")))
+    }
+
+    fn view_blocks<'a>(layout: &'a PyramidLayout, vectors: ArrayView2<'a, f32>) -> impl Fn(usize, usize) -> Vec<f32> + 'a {
+        let bd = layout.block_dim();
+        move |i, q| vectors.row(i).iter().skip(q * bd).take(bd).copied().collect()
     }
 
     /// One PCA trained on the non-empty blocks of all patches of `vectors`
     /// (rows are SPVP vectors with the given layout).
     pub fn fit_shared(vectors: ArrayView2<f32>, layout: &PyramidLayout, cfg: &PcaConfig) -> Result<Self> {
         Self::check_width(layout, &vectors)?;
-        let rows = Self::training_rows(layout, vectors, None)?;
+        let rows = Self::training_rows(layout, vectors.nrows(), &Self::view_blocks(layout, vectors), None)?;
         let pca = Pca::fit_with(rows.view(), cfg)?;
         Self::new(layout.clone(), SpvpProjection::Shared(pca))
     }
@@ -377,10 +382,17 @@ impl SpvpPca {
     /// blocks.
     pub fn fit_per_patch(vectors: ArrayView2<f32>, layout: &PyramidLayout, cfg: &PcaConfig) -> Result<Self> {
         Self::check_width(layout, &vectors)?;
+        Self::fit_per_patch_blocks(vectors.nrows(), layout, cfg, &Self::view_blocks(layout, vectors))
+    }
+
+    /// [`SpvpPca::fit_per_patch`] over `n` vectors given block by block (`block(i, q)`: patch
+    /// `q` of vector `i`), so a caller holding them compactly (f16) never builds them as f32.
+    pub fn fit_per_patch_blocks(n: usize, layout: &PyramidLayout, cfg: &PcaConfig, block: &dyn Fn(usize, usize) -> Vec<f32>) -> Result<Self> {
         let pcas = (0..layout.n_patches())
             .map(|p| {
-                let rows = Self::training_rows(layout, vectors, Some(p))?;
-                Pca::fit_with(rows.view(), cfg).map_err(|e| PoolError::InvalidArgument(format!("patch {p}: {e}")))
+                let rows = Self::training_rows(layout, n, block, Some(p))?;
+                let cfg = PcaConfig { n_components: cfg.n_components.min(rows.nrows().saturating_sub(1).max(1)), ..cfg.clone() };
+                Pca::fit_with(rows.view(), &cfg).map_err(|e| PoolError::InvalidArgument(format!("patch {p}: {e}")))
             })
             .collect::<Result<Vec<_>>>()?;
         Self::new(layout.clone(), SpvpProjection::PerPatch(pcas))
