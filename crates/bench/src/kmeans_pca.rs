@@ -22,6 +22,7 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::time::Instant;
 
+use crate::load_average;
 use anyhow::{anyhow, Context, Result};
 use ndarray::{Array2, ArrayView2, Axis};
 use rand::{Rng, SeedableRng};
@@ -55,13 +56,6 @@ fn thread_pool(threads: usize) -> Result<rayon::ThreadPool> {
         .context("building the benchmark thread pool")
 }
 
-/// `/proc/loadavg`'s first three fields, or "unknown".
-fn load_average() -> String {
-    std::fs::read_to_string("/proc/loadavg")
-        .ok()
-        .map(|s| s.split_whitespace().take(3).collect::<Vec<_>>().join(" "))
-        .unwrap_or_else(|| "unknown".into())
-}
 
 // ---------------------------------------------------------------------------
 // Deterministic data.

@@ -113,6 +113,12 @@ pub fn run(home: &Path, cmd: BenchCmd) -> Result<()> {
     }
 }
 
+/// /proc/loadavg's first three fields: other work on the machine skews both sides of a
+/// comparison, so every benchmark prints it.
+pub fn load_average() -> String {
+    std::fs::read_to_string("/proc/loadavg").map(|l| l.split_whitespace().take(3).collect::<Vec<_>>().join(" ")).unwrap_or_else(|_| "unknown".into())
+}
+
 /// A file of the project's shared test data (`shared/data/<rel>` beside the working directory or
 /// one of its ancestors, or under `$VPR_SHARED_DATA`), when it is there. Benchmarks use it for
 /// real inputs (the Tokyo 24/7 image, Daejeon520 positions) and fall back to generated ones.

@@ -12,6 +12,7 @@
 use vpr_core::Hit;
 use vpr_index::{Index, Metric, SearchParams};
 use vpr_linalg::gemm::dot;
+use crate::load_average;
 use anyhow::{bail, Context, Result};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -385,11 +386,6 @@ fn describe_reference(info: &serde_json::Value) -> String {
         s("blas_threshold"),
         s("glibc_tunables")
     )
-}
-
-/// /proc/loadavg's first three fields (other work on the machine skews both engines).
-fn load_average() -> String {
-    std::fs::read_to_string("/proc/loadavg").map(|l| l.split_whitespace().take(3).collect::<Vec<_>>().join(" ")).unwrap_or_else(|_| "unknown".into())
 }
 
 /// The report as a plain-text table, with vpr/FAISS QPS ratios on the vpr rows.

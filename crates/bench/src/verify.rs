@@ -16,6 +16,7 @@
 //! OpenCV runs through the embedded `scripts/opencv_verify.py`; without Python or
 //! `opencv-python-headless` the vpr rows are still printed and the table says why.
 
+use crate::load_average;
 use anyhow::{bail, Context, Result};
 use clap::Args;
 use std::fmt::Write as _;
@@ -296,10 +297,6 @@ fn format_report(rows: &[FitRow], pairs: &[PairRow], cv_pairs: &[PairRow], reran
     }
     let _ = writeln!(s, "load average before: {load_before}, after: {}", load_average());
     s
-}
-
-fn load_average() -> String {
-    std::fs::read_to_string("/proc/loadavg").map(|l| l.split_whitespace().take(3).collect::<Vec<_>>().join(" ")).unwrap_or_else(|_| "unknown".into())
 }
 
 #[cfg(test)]

@@ -128,9 +128,9 @@ fn train_and_describe_real_images() {
     let o = vpr(&["describe", "--model", model.to_str().unwrap(), q.to_str().unwrap(), "--out", out.to_str().unwrap()]);
     assert!(o.status.success(), "{}", text(&o));
     let (shape, v) = vpr_data::npy::read::<f32>(&out).unwrap();
-    // 10 reference images allow 10 PCA components.
-    assert_eq!(shape, vec![10, 10]);
-    for row in v.chunks(10) {
+    // 10 reference images span 9 centred directions, so PCA keeps 9 components.
+    assert_eq!(shape, vec![10, 9]);
+    for row in v.chunks(9) {
         assert!((row.iter().map(|x| x * x).sum::<f32>() - 1.0).abs() < 1e-3);
     }
     assert_eq!(std::fs::read_to_string(out.with_extension("txt")).unwrap().lines().count(), 10);

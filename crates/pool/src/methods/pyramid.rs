@@ -58,7 +58,7 @@ use serde::{Deserialize, Serialize};
 use crate::error::{shape_err, PoolError, Result};
 use vpr_linalg::Codebook;
 use crate::local::{l2_normalize, LocalFeatures};
-use crate::methods::vlad::{add_residuals, check_codebook, normalize_vlad, VladNorm};
+use crate::methods::vlad::{add_residuals, add_weighted_residuals, check_codebook, normalize_vlad, VladNorm};
 use vpr_linalg::pca::{Pca, PcaConfig};
 
 /// The paper's pyramid: 1x1, 2x2 and 4x4 grids.
@@ -168,6 +168,68 @@ pub fn patch_vlads(f: &LocalFeatures, codebook: &Codebook, levels: &[usize], nor
     Ok(out)
 }
 
+/// The patches of a `g x g` grid over a `w x h` image that pixel `(x, y)` votes for, with
+/// bilinear weights summing to 1: the four patches whose centres surround it (fewer at the image
+/// border, where the outer patches take the whole weight).
+pub fn soft_patches(x: f32, y: f32, image_size: (u32, u32), g: usize) -> Vec<(usize, f64)> {
+    let axis = |v: f32, extent: u32| -> [(usize, f64); 2] {
+        // Continuous cell coordinate whose integers are patch centres.
+        let t = f64::from(v) / f64::from(extent.max(1)) * g as f64 - 0.5;
+        let i0 = t.floor();
+        let frac = t - i0;
+        let clamp = |i: f64| i.max(0.0).min((g - 1) as f64) as usize;
+        [(clamp(i0), 1.0 - frac), (clamp(i0 + 1.0), frac)]
+    };
+    let (ys, xs) = (axis(y, image_size.1), axis(x, image_size.0));
+    let mut out: Vec<(usize, f64)> = Vec::with_capacity(4);
+    for (r, wr) in ys {
+        for (c, wc) in xs {
+            let (p, w) = (r * g + c, wr * wc);
+            if w <= 0.0 {
+                continue;
+            }
+            match out.iter_mut().find(|(q, _)| *q == p) {
+                Some(e) => e.1 += w,
+                None => out.push((p, w)),
+            }
+        }
+    }
+    out
+}
+
+/// [`patch_vlads`] with soft spatial assignment ([`soft_patches`]) on every grid finer than
+/// 1x1: each feature's residual is added to each of its patches times its weight.
+pub fn soft_patch_vlads(f: &LocalFeatures, codebook: &Codebook, levels: &[usize], norm: VladNorm) -> Result<Vec<Option<Vec<f32>>>> {
+    check_codebook(f, codebook)?;
+    let layout = PyramidLayout::new(levels, codebook.k(), codebook.dim())?;
+    let bd = layout.block_dim();
+    let words = if f.is_empty() { Vec::new() } else { codebook.assign(f.desc.view())? };
+    let mut out = Vec::with_capacity(layout.n_patches());
+    for &g in &layout.levels {
+        let mut members: Vec<(Vec<usize>, Vec<f64>)> = vec![(Vec::new(), Vec::new()); g * g];
+        for (i, p) in f.xy.rows().into_iter().enumerate() {
+            for (cell, w) in soft_patches(p[0], p[1], f.image_size, g) {
+                members[cell].0.push(i);
+                members[cell].1.push(w);
+            }
+        }
+        for (m, w) in members {
+            if m.is_empty() {
+                out.push(None);
+                continue;
+            }
+            let desc = f.desc.select(ndarray::Axis(0), &m);
+            let words: Vec<u32> = m.iter().map(|&i| words[i]).collect();
+            let mut acc = vec![0f64; bd];
+            add_weighted_residuals(desc.view(), &words, &w, codebook, &mut acc, norm.residual);
+            let mut v: Vec<f32> = acc.iter().map(|&a| a as f32).collect();
+            normalize_vlad(&mut v, layout.d, norm);
+            out.push(Some(v));
+        }
+    }
+    Ok(out)
+}
+
 /// How much each pyramid level weighs in the SPVP similarity.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub enum LevelWeights {
@@ -204,11 +266,15 @@ pub struct SpvpConfig {
     pub weights: LevelWeights,
     /// L2-normalise the concatenation (default `true`).
     pub final_l2: bool,
+    /// Bilinear (soft) assignment of features to the patches of each grid finer than 1x1
+    /// (default `false`: each feature votes for the one patch that contains it).
+    #[serde(default)]
+    pub soft: bool,
 }
 
 impl Default for SpvpConfig {
     fn default() -> Self {
-        Self { levels: DEFAULT_LEVELS.to_vec(), norm: VladNorm::default(), weights: LevelWeights::Patch, final_l2: true }
+        Self { levels: DEFAULT_LEVELS.to_vec(), norm: VladNorm::default(), weights: LevelWeights::Patch, final_l2: true, soft: false }
     }
 }
 
@@ -222,7 +288,7 @@ impl SpvpConfig {
 /// Spatial Pyramid VLAD Pooling: ordered concatenation of patch VLADs (see
 /// the module docs), length `PyramidLayout::dim()`.
 pub fn spvp(f: &LocalFeatures, codebook: &Codebook, cfg: &SpvpConfig) -> Result<Vec<f32>> {
-    let blocks = patch_vlads(f, codebook, &cfg.levels, cfg.norm)?;
+    let blocks = if cfg.soft { soft_patch_vlads(f, codebook, &cfg.levels, cfg.norm)? } else { patch_vlads(f, codebook, &cfg.levels, cfg.norm)? };
     let bd = codebook.k() * codebook.dim();
     let mut out = Vec::with_capacity(blocks.len() * bd);
     let mut blocks = blocks.into_iter();

@@ -121,7 +121,16 @@ pub enum PoolingMethod {
     Vlad { variant: VladVariant },
     NetVladSoft { alpha: f32 },
     Mop { levels: Vec<usize> },
-    Spvp { levels: Vec<usize>, weights: LevelWeights, variant: VladVariant },
+    /// `soft`: features near a patch border vote for the neighbouring patches too (bilinear
+    /// weights on the patch grid), so a small shift of the view moves a feature's vote
+    /// gradually instead of all at once.
+    Spvp {
+        levels: Vec<usize>,
+        weights: LevelWeights,
+        variant: VladVariant,
+        #[serde(default)]
+        soft: bool,
+    },
 }
 
 /// Everything a pooling method may need for one image. Only `features` is
@@ -223,8 +232,8 @@ impl PoolingMethod {
             PoolingMethod::Vlad { variant } => vlad(f, cb()?, variant.norm()),
             PoolingMethod::NetVladSoft { alpha } => netvlad_soft(f, cb()?, *alpha, VladNorm::netvlad()),
             PoolingMethod::Mop { levels } => mop(f, cb()?, &MopConfig::with_levels(levels)),
-            PoolingMethod::Spvp { levels, weights, variant } => {
-                let cfg = SpvpConfig { levels: levels.clone(), norm: variant.norm(), weights: weights.clone(), ..SpvpConfig::default() };
+            PoolingMethod::Spvp { levels, weights, variant, soft } => {
+                let cfg = SpvpConfig { levels: levels.clone(), norm: variant.norm(), weights: weights.clone(), soft: *soft, ..SpvpConfig::default() };
                 spvp(f, cb()?, &cfg)
             }
         }
@@ -233,7 +242,7 @@ impl PoolingMethod {
     /// SPVP over `levels` with the paper's defaults (patch weights, square-root power, plain
     /// residuals).
     pub fn spvp(levels: &[usize]) -> PoolingMethod {
-        PoolingMethod::Spvp { levels: levels.to_vec(), weights: LevelWeights::Patch, variant: VladVariant::default() }
+        PoolingMethod::Spvp { levels: levels.to_vec(), weights: LevelWeights::Patch, variant: VladVariant::default(), soft: false }
     }
 
     /// Plain VLAD.
@@ -276,8 +285,11 @@ impl fmt::Display for PoolingMethod {
                     write!(f, "vlad({})", a.join(","))
                 }
             }
-            PoolingMethod::Spvp { levels, weights, variant } => {
+            PoolingMethod::Spvp { levels, weights, variant, soft } => {
                 let mut a = vec![join(levels)];
+                if *soft {
+                    a.push("soft".into());
+                }
                 match weights {
                     LevelWeights::Patch => {}
                     LevelWeights::Equal => a.push("lw=equal".into()),
@@ -374,9 +386,11 @@ impl FromStr for PoolingMethod {
             }),
             "mop" => Ok(PoolingMethod::Mop { levels: level_list()? }),
             "spvp" => {
-                let (mut levels, mut weights, mut variant) = (Vec::new(), LevelWeights::Patch, VladVariant::default());
+                let (mut levels, mut weights, mut variant, mut soft) = (Vec::new(), LevelWeights::Patch, VladVariant::default(), false);
                 for a in args.iter().flatten() {
-                    if let Some(w) = a.strip_prefix("lw=") {
+                    if *a == "soft" {
+                        soft = true;
+                    } else if let Some(w) = a.strip_prefix("lw=") {
                         weights = match w {
                             "patch" => LevelWeights::Patch,
                             "equal" => LevelWeights::Equal,
@@ -396,7 +410,7 @@ impl FromStr for PoolingMethod {
                         return Err(err(format!("lw= gives {} weights for {} levels", w.len(), levels.len())));
                     }
                 }
-                Ok(PoolingMethod::Spvp { levels, weights, variant })
+                Ok(PoolingMethod::Spvp { levels, weights, variant, soft })
             }
             "" => Err(err("empty method name".into())),
             other => Err(err(format!(

@@ -112,9 +112,14 @@ pub(crate) fn check_codebook(f: &LocalFeatures, codebook: &Codebook) -> Result<(
 /// `out` (`K*D`, word-major), accumulating in f64 via `acc`; with `unit`, each residual is
 /// scaled to unit length first (residual normalisation).
 pub(crate) fn add_residuals(desc: ArrayView2<f32>, words: &[u32], codebook: &Codebook, acc: &mut [f64], unit: bool) {
+    add_weighted_residuals(desc, words, &[], codebook, acc, unit)
+}
+
+/// [`add_residuals`] with residual `i` scaled by `weights[i]` (all 1 when `weights` is empty).
+pub(crate) fn add_weighted_residuals(desc: ArrayView2<f32>, words: &[u32], weights: &[f64], codebook: &Codebook, acc: &mut [f64], unit: bool) {
     let d = codebook.dim();
     let mut r = vec![0f64; d];
-    for (row, &w) in desc.rows().into_iter().zip(words) {
+    for (i, (row, &w)) in desc.rows().into_iter().zip(words).enumerate() {
         let w = w as usize;
         let c = codebook.centroids.row(w);
         for ((ri, &x), &cv) in r.iter_mut().zip(row.iter()).zip(c.iter()) {
@@ -125,7 +130,7 @@ pub(crate) fn add_residuals(desc: ArrayView2<f32>, words: &[u32], codebook: &Cod
             if n > 1e-12 { 1.0 / n } else { 0.0 }
         } else {
             1.0
-        };
+        } * weights.get(i).copied().unwrap_or(1.0);
         for (a, ri) in acc[w * d..(w + 1) * d].iter_mut().zip(&r) {
             *a += ri * scale;
         }

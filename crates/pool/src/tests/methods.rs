@@ -410,3 +410,27 @@ fn vlad_variants_by_hand_and_by_name() {
     assert_eq!(p.to_string(), "effnet-lite0/s16/top1000/pca40 | spvp(1,2,lw=equal,rn;k=64) | pca-w(2048)");
     assert_eq!(p.to_string().parse::<crate::pipeline::PipelineSpec>().unwrap(), p);
 }
+
+/// Soft spatial assignment: weights sum to one, a feature at a patch centre votes for that patch
+/// alone, one on the border between two patches splits evenly, and the grammar round-trips.
+#[test]
+fn soft_patch_assignment() {
+    use crate::methods::pyramid::soft_patches;
+    for &(x, y) in &[(0.0f32, 0.0f32), (100.0, 37.0), (319.0, 239.0), (160.0, 120.0), (639.0, 479.0)] {
+        for g in [1usize, 2, 4] {
+            let w = soft_patches(x, y, (640, 480), g);
+            let total: f64 = w.iter().map(|p| p.1).sum();
+            assert!((total - 1.0).abs() < 1e-9, "({x}, {y}) g={g}: {w:?}");
+            assert!(w.iter().all(|&(p, _)| p < g * g));
+        }
+    }
+    // Centre of the top-left patch of a 2x2 grid over 640x480.
+    assert_eq!(soft_patches(160.0, 120.0, (640, 480), 2), vec![(0, 1.0)]);
+    // On the vertical border between the two top patches (x = 320), at their centre height.
+    let border = soft_patches(320.0, 120.0, (640, 480), 2);
+    assert_eq!(border.len(), 2);
+    assert!(border.iter().all(|&(p, w)| (p == 0 || p == 1) && (w - 0.5).abs() < 1e-9), "{border:?}");
+    let m: PoolingMethod = "spvp(1,2,soft,lw=equal)".parse().unwrap();
+    assert_eq!(m.to_string(), "spvp(1,2,soft,lw=equal)");
+    assert_eq!(m.to_string().parse::<PoolingMethod>().unwrap(), m);
+}
