@@ -113,32 +113,44 @@ pub struct Preset {
 }
 
 /// Every named pipeline, the one table behind bare names on the command line, in reports and in
-/// `--help`. Codebook methods use DELF-style features (top 1000 stride-16 cells, PCA to 40-D,
-/// 256 words); codebook-free ones pool the raw stride-16 activations of every location.
+/// `--help`. Codebook methods use DELF-style features (top 1000 stride-16 cells, PCA to 64-D,
+/// 256 words) and square-root whitening; codebook-free ones pool the raw stride-16 activations of
+/// every location. `spvp-paper` is the paper's configuration as published.
+///
+/// The defaults were chosen on leave-one-out Street View (Cambridge, 2,048 views, 25 m, R@1):
+/// 64-D local features beat 40-D for both SPVP (82.9 vs 81.8) and VLAD (80.3 vs 78.9); whitening
+/// power 0.5 beats full whitening (SPVP (1,2) 81.3 vs 80.3 unwhitened, VLAD 78.9 vs 78.1; full
+/// whitening to 2048 was below both); the 4x4 level adds nothing once levels weigh the same
+/// (81.8 either way) and costs 4x the pooled width, so the preset pyramid is whole image + 2x2.
 pub const PRESETS: &[Preset] = &[
     Preset {
         name: "spvp",
+        pipeline: "effnet-lite0/s16/top1000/pca64 | spvp(1,2,lw=equal;k=256) | pca-w(2048;p=0.5)",
+        about: "SPVP: VLAD of the whole image and its 2x2 patches, levels weighted alike, concatenated, PCA-whitened (power 0.5)",
+    },
+    Preset {
+        name: "spvp-paper",
         pipeline: "effnet-lite0/s16/top1000/pca40 | spvp(1,2,4;k=256) | pca-w(2048)",
-        about: "the paper's SPVP: VLAD of the whole image, 2x2 and 4x4 patches, concatenated, PCA-whitened",
+        about: "the paper's SPVP as published: 40-D local features, whole image + 2x2 + 4x4 patches (215,040-D), fully whitened",
     },
     Preset {
         name: "vlad",
-        pipeline: "effnet-lite0/s16/top1000/pca40 | vlad(k=256) | pca-w(2048)",
-        about: "VLAD (Jégou et al. 2010) with intra- and power-normalisation, PCA-whitened",
+        pipeline: "effnet-lite0/s16/top1000/pca64 | vlad(k=256) | pca-w(2048;p=0.5)",
+        about: "VLAD (Jégou et al. 2010) with intra- and power-normalisation, PCA-whitened (power 0.5)",
     },
     Preset {
         name: "netvlad-soft",
-        pipeline: "effnet-lite0/s16/top1000/pca40 | netvlad-soft(alpha=100;k=256) | pca-w(2048)",
-        about: "NetVLAD's soft-assignment aggregation on a fixed codebook, PCA-whitened",
+        pipeline: "effnet-lite0/s16/top1000/pca64 | netvlad-soft(alpha=100;k=256) | pca-w(2048;p=0.5)",
+        about: "NetVLAD's soft-assignment aggregation on a fixed codebook, PCA-whitened (power 0.5)",
     },
     Preset {
         name: "mop",
-        pipeline: "effnet-lite0/s16/top1000/pca40 | mop(1,2,4;k=256) | pca-w(2048)",
+        pipeline: "effnet-lite0/s16/top1000/pca64 | mop(1,2,4;k=256) | pca-w(2048;p=0.5)",
         about: "multi-scale orderless pooling (Gong et al. 2014): patch VLADs summed per level",
     },
     Preset {
         name: "bow",
-        pipeline: "effnet-lite0/s16/top1000/pca40 | bow(k=256) | none",
+        pipeline: "effnet-lite0/s16/top1000/pca64 | bow(k=256) | none",
         about: "bag of visual words with TF-IDF",
     },
     Preset { name: "gem", pipeline: "effnet-lite0/s16/all/raw | gem(p=3) | none", about: "generalised-mean pooling" },
@@ -318,6 +330,11 @@ impl FromStr for PipelineSpec {
 /// `spvp(1,2;k=64)`, `gem(p=4)` — the preset's other stages are kept.
 fn from_preset(input: &str) -> Result<PipelineSpec> {
     let term = input.trim();
+    // A preset's own name stands for its whole pipeline, including its pooling arguments
+    // (`spvp` is not the same as a bare `spvp(...)` term with default arguments).
+    if let Some(p) = preset(term) {
+        return p.pipeline.parse();
+    }
     let (method, k) = split_k(term, input)?;
     let pooling: PoolingMethod = method.parse().map_err(|_| {
         let names: Vec<&str> = PRESETS.iter().map(|p| p.name).collect();
@@ -389,7 +406,9 @@ mod tests {
     #[test]
     fn bare_names_use_presets() {
         let p: PipelineSpec = "spvp".parse().unwrap();
-        assert_eq!(p.to_string(), "effnet-lite0/s16/top1000/pca40 | spvp(1,2,4;k=256) | pca-w(2048)");
+        assert_eq!(p.to_string(), "effnet-lite0/s16/top1000/pca64 | spvp(1,2,lw=equal;k=256) | pca-w(2048;p=0.5)");
+        let paper: PipelineSpec = "spvp-paper".parse().unwrap();
+        assert_eq!(paper.to_string(), "effnet-lite0/s16/top1000/pca40 | spvp(1,2,4;k=256) | pca-w(2048)");
         let g: PipelineSpec = "gem".parse().unwrap();
         assert_eq!(g.to_string(), "effnet-lite0/s16/all/raw | gem(p=3) | none");
     }
@@ -397,9 +416,10 @@ mod tests {
     #[test]
     fn presets_with_arguments_and_other_backbones() {
         let v: PipelineSpec = "vlad(k=16)".parse().unwrap();
-        assert_eq!(v.to_string(), "effnet-lite0/s16/top1000/pca40 | vlad(k=16) | pca-w(2048)");
-        let s: PipelineSpec = "spvp(1,2;k=32)".parse().unwrap();
-        assert_eq!(s.to_string(), "effnet-lite0/s16/top1000/pca40 | spvp(1,2;k=32) | pca-w(2048)");
+        assert_eq!(v.to_string(), "effnet-lite0/s16/top1000/pca64 | vlad(k=16) | pca-w(2048;p=0.5)");
+        // A pooling term replaces the preset's pooling and keeps its other stages.
+        let s: PipelineSpec = "spvp(1,2,4;k=32)".parse().unwrap();
+        assert_eq!(s.to_string(), "effnet-lite0/s16/top1000/pca64 | spvp(1,2,4;k=32) | pca-w(2048;p=0.5)");
         assert!("gem(k=3)".parse::<PipelineSpec>().is_err());
         for p in PRESETS {
             let spec: PipelineSpec = p.name.parse().unwrap();

@@ -47,9 +47,9 @@ pub struct EvalArgs {
     /// Backbones whose local features are evaluated (comma-separated).
     #[arg(long, default_value = "effnet-lite0")]
     backbones: String,
-    /// Pipelines, comma-separated: preset names (spvp, vlad, gem, spoc, mac, rmac, mop,
+    /// Pipelines, comma-separated: preset names (spvp, spvp-paper, vlad, gem, spoc, mac, rmac, mop,
     /// netvlad-soft, bow) or full pipeline strings; the backbone part is replaced by each backbone.
-    #[arg(long, default_value = "spvp,vlad,netvlad-soft,mop,bow,gem,spoc,mac,rmac")]
+    #[arg(long, default_value = "spvp,spvp-paper,vlad,netvlad-soft,mop,bow,gem,spoc,mac,rmac")]
     pipelines: String,
     /// Distance thresholds D in metres (geographic datasets).
     #[arg(long, default_value = "10,20,25,30,40,50")]
@@ -365,11 +365,17 @@ fn extract_cached(
     Ok(ex)
 }
 
-/// Short label of a pipeline argument: a preset name as given, else its pooling and reduction.
+/// Short label of a pipeline argument: a preset name as given, else the pipeline without its
+/// backbone (tables are per backbone). The local stage stays: two pipelines that differ only in
+/// their local features (`pca40` vs `pca64`) must not share a row name.
 fn label_of(arg: &str) -> String {
     match arg.split_once('|') {
         None => arg.trim().to_string(),
-        Some((_, rest)) => rest.split('|').map(str::trim).collect::<Vec<_>>().join(" | "),
+        Some((local, rest)) => {
+            let local = local.trim();
+            let local = local.split_once('/').map_or(local, |(_, l)| l);
+            std::iter::once(local).chain(rest.split('|').map(str::trim)).collect::<Vec<_>>().join(" | ")
+        }
     }
 }
 
@@ -842,6 +848,7 @@ mod tests {
     #[test]
     fn pipelines_split_outside_parentheses() {
         assert_eq!(super::split_pipelines("spvp(1,2,4;k=256), gem,vlad(k=16)"), vec!["spvp(1,2,4;k=256)", "gem", "vlad(k=16)"]);
-        assert_eq!(super::label_of("effnet-lite0/s16/top1000/pca40 | vlad(k=16) | none"), "vlad(k=16) | none");
+        assert_eq!(super::label_of("effnet-lite0/s16/top1000/pca40 | vlad(k=16) | none"), "s16/top1000/pca40 | vlad(k=16) | none");
+        assert_eq!(super::label_of(" spvp-paper "), "spvp-paper");
     }
 }

@@ -18,8 +18,8 @@ pub struct TrainArgs {
     /// Training images: a folder (searched recursively) or a text file listing one path per line.
     #[arg(long)]
     images: PathBuf,
-    /// The pipeline, e.g. `effnet-lite0/s16/top1000/pca40 | spvp(1,2,4;k=256) | pca-w(2048)`, or a
-    /// bare method name (spvp, vlad, netvlad-soft, mop, bow, gem, spoc, mac, rmac) for its defaults.
+    /// The pipeline, e.g. `effnet-lite0/s16/top1000/pca64 | spvp(1,2,lw=equal;k=256) | pca-w(2048;p=0.5)`, or a
+    /// preset name (spvp, spvp-paper, vlad, netvlad-soft, mop, bow, gem, spoc, mac, rmac).
     #[arg(long, default_value = "spvp")]
     pipeline: String,
     /// Output model file.

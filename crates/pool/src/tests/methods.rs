@@ -407,7 +407,7 @@ fn vlad_variants_by_hand_and_by_name() {
     assert!("vlad(fast)".parse::<PoolingMethod>().is_err());
     assert!("spvp(1,2,lw=1:2:3)".parse::<PoolingMethod>().is_err(), "3 weights for 2 levels");
     let p: crate::pipeline::PipelineSpec = "spvp(1,2,lw=equal,rn;k=64)".parse().unwrap();
-    assert_eq!(p.to_string(), "effnet-lite0/s16/top1000/pca40 | spvp(1,2,lw=equal,rn;k=64) | pca-w(2048)");
+    assert_eq!(p.to_string(), "effnet-lite0/s16/top1000/pca64 | spvp(1,2,lw=equal,rn;k=64) | pca-w(2048;p=0.5)");
     assert_eq!(p.to_string().parse::<crate::pipeline::PipelineSpec>().unwrap(), p);
 }
 
