@@ -46,6 +46,37 @@ pub struct TrainingSummary {
     pub seconds: f64,
 }
 
+impl TrainingSummary {
+    /// What a user should know about the descriptor reduction this training produced: fewer
+    /// components than asked, and full whitening of nearly as many components as training
+    /// vectors. The second is a trap, not a detail: whitened onto all n - 1 directions that n
+    /// centred vectors span, those vectors become equidistant (their Gram matrix is a multiple of
+    /// the centring matrix), so a database the model was trained on can no longer be searched
+    /// (measured: Street View leave-one-out R@1 4.6 % for SPVP pca-w(2047) on 2,048 images,
+    /// against 82.9 % with square-root whitening).
+    pub fn reduction_notes(&self, whiten_power: f32) -> Vec<String> {
+        let mut notes = Vec::new();
+        if self.reduction_dim_used < self.reduction_dim_requested {
+            notes.push(format!(
+                "PCA to {} requested, {} training vectors allow {}",
+                self.reduction_dim_requested, self.reduction_samples, self.reduction_dim_used
+            ));
+        }
+        if whiten_power > 0.75 && self.reduction_dim_used > 0 && 2 * self.reduction_dim_used > self.reduction_samples {
+            notes.push(format!(
+                "full whitening of {} components from only {} training vectors makes those vectors nearly equidistant, \
+                 so searching the images the model was trained on degrades: train on at least {} images or use a \
+                 whitening power of 0.5 (pca-w({};p=0.5))",
+                self.reduction_dim_used,
+                self.reduction_samples,
+                2 * self.reduction_dim_used,
+                self.reduction_dim_requested
+            ));
+        }
+        notes
+    }
+}
+
 /// The JSON part of the artefact.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct ModelHeader {
@@ -325,6 +356,39 @@ fn stack_rows(rows: &[Vec<f32>], d: usize) -> Result<Array2<f32>> {
 pub(crate) mod tests {
     use super::*;
     use rand::{Rng, SeedableRng};
+
+    /// The trap `reduction_notes` warns about, shown on real numbers: fully whitened onto all
+    /// n - 1 directions, n training vectors are equidistant; square-root whitening keeps them
+    /// apart. And the note appears exactly for the first.
+    #[test]
+    fn full_whitening_onto_every_direction_makes_training_vectors_equidistant() {
+        let mut rng = rand::rngs::StdRng::seed_from_u64(5);
+        let (n, d) = (40, 200);
+        // Four places, ten views each: views of one place are close, places far apart.
+        let x = ndarray::Array2::from_shape_fn((n, d), |(i, j)| rng.gen::<f32>() + if i % 4 == j % 4 { 3.0 } else { 0.0 });
+        let dists = |p: f32| -> (f32, f32) {
+            let mut cfg = vpr_linalg::pca::PcaConfig::new(n - 1, true, 0);
+            cfg.whiten_power = p;
+            let pca = vpr_linalg::pca::Pca::fit_with(x.view(), &cfg).unwrap();
+            let y = pca.transform(x.view()).unwrap();
+            let mut all = Vec::new();
+            for a in 0..n {
+                for b in a + 1..n {
+                    all.push((&y.row(a) - &y.row(b)).mapv(|v| v * v).sum().sqrt());
+                }
+            }
+            let (lo, hi) = all.iter().fold((f32::MAX, 0f32), |(lo, hi), &v| (lo.min(v), hi.max(v)));
+            (lo, hi)
+        };
+        let (lo, hi) = dists(1.0);
+        assert!(hi / lo < 1.01, "fully whitened: all pairwise distances alike ({lo}..{hi})");
+        let (lo, hi) = dists(0.5);
+        assert!(hi / lo > 1.5, "square-root whitened: places stay apart ({lo}..{hi})");
+        let t = TrainingSummary { reduction_samples: n, reduction_dim_requested: 64, reduction_dim_used: n - 1, ..Default::default() };
+        assert!(t.reduction_notes(1.0).iter().any(|s| s.contains("equidistant")));
+        assert!(!t.reduction_notes(0.5).iter().any(|s| s.contains("equidistant")));
+        assert!(t.reduction_notes(0.5).iter().any(|s| s.contains("allow 39")));
+    }
 
     /// Synthetic local features: 12 images of 60 features in 16-D, clustered, spread over the image.
     pub(crate) fn features() -> Vec<LocalFeatures> {

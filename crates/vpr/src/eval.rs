@@ -689,10 +689,7 @@ pub fn run(home: &Path, a: EvalArgs) -> Result<()> {
                     };
                     let scores = report::score(sds, &truth_lists, &out.ranking, &score_cfg)?;
                     let t = &out.model.training;
-                    let mut mnotes = Vec::new();
-                    if t.reduction_dim_used < t.reduction_dim_requested {
-                        mnotes.push(format!("PCA to {} requested, {} training vectors allow {}", t.reduction_dim_requested, t.reduction_samples, t.reduction_dim_used));
-                    }
+                    let mut mnotes = t.reduction_notes(spec.reduction.whitening());
                     if t.images_used < t.images_listed {
                         mnotes.push(format!("trained on a seeded sample of {} of the {} database images", t.images_used, t.images_listed));
                     }

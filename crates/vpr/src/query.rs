@@ -15,19 +15,8 @@ pub struct QueryArgs {
     /// Query images (files or folders).
     #[arg(required = true)]
     images: Vec<PathBuf>,
-    /// Matches per query.
-    #[arg(long, default_value_t = 10)]
-    top: usize,
-    /// Inverted lists scanned per query (IVF indexes).
-    #[arg(long, default_value_t = 32)]
-    nprobe: usize,
-    /// Re-rank the top K by geometric verification, e.g. `rerank(xfeat;k=100)` (default: as the
-    /// index was built; the index must keep the matching local features).
-    #[arg(long, conflicts_with = "no_rerank")]
-    rerank: Option<String>,
-    /// First-stage order only, even if the index could re-rank.
-    #[arg(long)]
-    no_rerank: bool,
+    #[command(flatten)]
+    rank: crate::serve::RankArgs,
     /// Images processed at once (each with its own network session).
     #[arg(long, default_value_t = 2)]
     parallel: usize,
@@ -55,11 +44,11 @@ pub fn run(home: &Path, a: QueryArgs) -> Result<()> {
     }
     let cores = std::thread::available_parallelism().map_or(2, |n| n.get());
     let workers = a.parallel.clamp(1, paths.len());
-    let rerank = crate::serve::rerank_mode(a.rerank.as_deref(), a.no_rerank)?;
-    let opts = LocatorOptions { workers, threads: (cores / workers).max(1), nprobe: a.nprobe, rerank, ..Default::default() };
+    let rerank = a.rank.rerank_mode()?;
+    let opts = LocatorOptions { workers, threads: (cores / workers).max(1), nprobe: a.rank.nprobe, rerank, ..Default::default() };
     let locator = Locator::open(home, &a.index, opts)?;
     let pool = rayon::ThreadPoolBuilder::new().num_threads(workers).build()?;
-    let results: Vec<Result<Located>> = pool.install(|| paths.par_iter().map(|p| locator.locate_file(p, a.top)).collect());
+    let results: Vec<Result<Located>> = pool.install(|| paths.par_iter().map(|p| locator.locate_file(p, a.rank.top)).collect());
 
     let mut out = Vec::new();
     let mut csv = String::from("query,rank,id,path,score,lat,lon,distance_m\n");

@@ -57,28 +57,37 @@ struct RunArgs {
     /// Whole-request timeout in seconds (upload, queue and work).
     #[arg(long, default_value_t = 30.0)]
     timeout_s: f64,
-    /// Matches returned when a request does not ask for a number.
-    #[arg(long, default_value_t = 10)]
-    top: usize,
-    /// Inverted lists scanned per query (IVF indexes).
-    #[arg(long, default_value_t = 32)]
-    nprobe: usize,
-    /// Re-rank the top K by geometric verification, e.g. `rerank(xfeat;k=100)` (default: as the
-    /// index was built).
-    #[arg(long, conflicts_with = "no_rerank")]
-    rerank: Option<String>,
-    /// First-stage order only, even if the index could re-rank.
-    #[arg(long)]
-    no_rerank: bool,
+    #[command(flatten)]
+    rank: RankArgs,
 }
 
-/// The re-ranking a query or the service asks for.
-pub fn rerank_mode(spec: Option<&str>, off: bool) -> Result<vpr_locate::Rerank> {
-    Ok(match (spec, off) {
-        (_, true) => vpr_locate::Rerank::Off,
-        (Some(s), false) => vpr_locate::Rerank::With(s.parse().map_err(|e: String| anyhow::anyhow!("--rerank: {e}"))?),
-        (None, false) => vpr_locate::Rerank::Index,
-    })
+/// How matches are ranked: the same flags on `vpr query` and `vpr serve`.
+#[derive(Args)]
+pub struct RankArgs {
+    /// Matches per query (for the service: when a request does not ask for a number).
+    #[arg(long, default_value_t = 10)]
+    pub top: usize,
+    /// Inverted lists scanned per query (IVF indexes).
+    #[arg(long, default_value_t = 32)]
+    pub nprobe: usize,
+    /// Re-rank the top K by geometric verification, e.g. `rerank(xfeat;k=100)` (default: as the
+    /// index was built; the index must keep the matching local features).
+    #[arg(long, conflicts_with = "no_rerank")]
+    pub rerank: Option<String>,
+    /// First-stage order only, even if the index could re-rank.
+    #[arg(long)]
+    pub no_rerank: bool,
+}
+
+impl RankArgs {
+    /// The re-ranking asked for.
+    pub fn rerank_mode(&self) -> Result<vpr_locate::Rerank> {
+        Ok(match (&self.rerank, self.no_rerank) {
+            (_, true) => vpr_locate::Rerank::Off,
+            (Some(s), false) => vpr_locate::Rerank::With(s.parse().map_err(|e: String| anyhow::anyhow!("--rerank: {e}"))?),
+            (None, false) => vpr_locate::Rerank::Index,
+        })
+    }
 }
 
 #[derive(Args)]
@@ -143,14 +152,14 @@ pub fn run(home: &Path, a: ServeArgs) -> Result<()> {
 
 fn serve(home: &Path, a: RunArgs) -> Result<()> {
     let Some(index) = a.index else { bail!("--index is required") };
-    if a.workers == 0 || a.top == 0 || a.timeout_s <= 0.0 || a.max_upload_mb == 0 {
+    if a.workers == 0 || a.rank.top == 0 || a.timeout_s <= 0.0 || a.max_upload_mb == 0 {
         bail!("--workers, --top, --timeout-s and --max-upload-mb must be positive");
     }
     let cores = std::thread::available_parallelism().map_or(2, |n| n.get());
     let threads = a.threads.unwrap_or((cores / a.workers).max(1));
     let limits = vpr_data::ImageLimits { max_side: a.max_side, max_pixels: a.max_megapixels.saturating_mul(1_000_000) };
-    let rerank = rerank_mode(a.rerank.as_deref(), a.no_rerank)?;
-    let opts = LocatorOptions { workers: a.workers, threads, nprobe: a.nprobe, limits, rerank, ..Default::default() };
+    let rerank = a.rank.rerank_mode()?;
+    let opts = LocatorOptions { workers: a.workers, threads, nprobe: a.rank.nprobe, limits, rerank, ..Default::default() };
     let t = std::time::Instant::now();
     let locator = Locator::open(home, &index, opts).with_context(|| format!("{}: cannot open the index", index.display()))?;
     let info = serde_json::json!({
@@ -169,7 +178,7 @@ fn serve(home: &Path, a: RunArgs) -> Result<()> {
         workers: a.workers,
         queue: a.queue,
         request_timeout: Duration::from_secs_f64(a.timeout_s),
-        default_top: a.top.min(100),
+        default_top: a.rank.top.min(100),
         ..Default::default()
     };
     let router = vpr_server::router(svc, cfg);

@@ -228,11 +228,8 @@ pub fn train(home: &Path, a: TrainArgs) -> Result<()> {
         t.seconds,
         vpr_core::memory::peak_resident_bytes().map_or(String::new(), |b| format!(", peak memory {}", vpr_core::memory::human_bytes(b)))
     );
-    if t.reduction_dim_used < t.reduction_dim_requested {
-        eprintln!(
-            "  note: PCA to {} was requested but {} training vectors allow only {} components",
-            t.reduction_dim_requested, t.reduction_samples, t.reduction_dim_used
-        );
+    for note in t.reduction_notes(m.header.pipeline.reduction.whitening()) {
+        eprintln!("  note: {note}");
     }
     if t.images_used == 0 {
         bail!("no training image could be read");
