@@ -7,9 +7,9 @@
 //! 32 queries per register block, AVX-512 FMAs over the descriptor dimension — that reduces
 //! each block on the spot into the running state the matcher needs: per query the best and
 //! second-best similarity and the best database index, per database vector the best query.
-//! The kernel is chosen at run time (AVX-512F); elsewhere a portable loop computes the same.
-//! A `gemm`-crate variant (tiles of the product, then the same reductions) is kept for
-//! comparison: `Kernel::Gemm`.
+//! The kernel is chosen at run time (AVX-512F); elsewhere the `gemm` crate's run-time dispatched
+//! tiles (AVX2 + FMA) compute the product and the same reductions follow (`Kernel::Gemm`).
+//! `Kernel::Portable` is the plain reference loop.
 
 use crate::error::VerifyError;
 use crate::quant::DbDescriptors;
@@ -23,7 +23,7 @@ const ROWS: usize = 8;
 /// Which implementation computes the similarities.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
 pub enum Kernel {
-    /// The fused blocked kernel (AVX-512 when the CPU has it, portable otherwise).
+    /// The fused blocked kernel where the CPU has AVX-512, `Gemm` otherwise.
     #[default]
     Auto,
     /// The fused blocked kernel without SIMD intrinsics (reference).
@@ -32,7 +32,9 @@ pub enum Kernel {
     Gemm,
     /// 8-bit codes on both sides: the database as stored (i8) or quantised per vector on the
     /// fly (f32 / f16), the query quantised per vector; exact i32 products with AVX-512 VNNI
-    /// (a portable loop elsewhere). About 3x faster than f32; similarity error ~1e-3 rms.
+    /// or AVX2 (the same values). About 3x faster than f32; similarity error ~1e-3 rms.
+    /// Without either, `match_packed` widens stored codes to f32 and matches with `Auto`
+    /// instead (see [`int8_is_native`]).
     Int8,
 }
 
@@ -175,11 +177,13 @@ pub fn top2(q: &PackedQuery, db: &[f32], nd: usize, kernel: Kernel) -> Top2 {
                         // asserted above and by PackedQuery's construction.
                         unsafe { avx512::top2(q, db, nd, &mut out) };
                     } else {
-                        top2_portable(q, db, nd, &mut out);
+                        // Without AVX-512 (AVX2 machines) the gemm crate's run-time dispatched
+                        // tiles are ~40x faster than the portable loop.
+                        top2_gemm(q, db, nd, &mut out);
                     }
                 }
                 #[cfg(not(target_arch = "x86_64"))]
-                top2_portable(q, db, nd, &mut out);
+                top2_gemm(q, db, nd, &mut out);
             }
         }
     }
@@ -255,6 +259,25 @@ impl Int8Db {
     }
 }
 
+/// Whether this CPU has a SIMD kernel for [`Kernel::Int8`] (AVX-512 VNNI, or AVX2). Elsewhere
+/// its portable loop is far slower than f32 tiles, so [`match_packed`] widens the codes and
+/// matches in f32.
+pub fn int8_is_native() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        has_vnni() || std::arch::is_x86_feature_detected!("avx2")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+fn has_vnni() -> bool {
+    std::arch::is_x86_feature_detected!("avx512f") && std::arch::is_x86_feature_detected!("avx512vnni")
+}
+
 /// Similarity reductions with 8-bit codes on both sides ([`Kernel::Int8`]).
 pub fn top2_int8(q: &PackedQuery, db: &Int8Db) -> Top2 {
     assert_eq!(db.dp, q.dp, "padded dimensions differ");
@@ -263,16 +286,19 @@ pub fn top2_int8(q: &PackedQuery, db: &Int8Db) -> Top2 {
     if q.n > 0 && nd > 0 {
         #[cfg(target_arch = "x86_64")]
         {
-            if std::arch::is_x86_feature_detected!("avx512f") && std::arch::is_x86_feature_detected!("avx512vnni") {
+            if has_vnni() {
                 // SAFETY: AVX-512F and VNNI are present (checked above); the buffers have the
                 // sizes Int8Db::fill and PackedQuery::new give them.
                 unsafe { avx512::top2_i8(q, db, &mut out) };
+            } else if std::arch::is_x86_feature_detected!("avx2") {
+                // SAFETY: AVX2 is present; the same buffer sizes.
+                unsafe { avx2::top2_i8(q, db, &mut out) };
             } else {
-                top2_int8_portable(q, db, &mut out);
+                top2_int8_portable_into(q, db, &mut out);
             }
         }
         #[cfg(not(target_arch = "x86_64"))]
-        top2_int8_portable(q, db, &mut out);
+        top2_int8_portable_into(q, db, &mut out);
     }
     out.q_best.truncate(q.n);
     out.q_second.truncate(q.n);
@@ -280,7 +306,18 @@ pub fn top2_int8(q: &PackedQuery, db: &Int8Db) -> Top2 {
     out
 }
 
-fn top2_int8_portable(q: &PackedQuery, db: &Int8Db, out: &mut Top2) {
+/// [`top2_int8`] without SIMD: the reference the SIMD kernels must equal exactly.
+pub fn top2_int8_portable(q: &PackedQuery, db: &Int8Db) -> Top2 {
+    assert_eq!(db.dp, q.dp, "padded dimensions differ");
+    let mut out = Top2::new(q.n_panels * LANES, db.n);
+    top2_int8_portable_into(q, db, &mut out);
+    out.q_best.truncate(q.n);
+    out.q_second.truncate(q.n);
+    out.q_arg.truncate(q.n);
+    out
+}
+
+fn top2_int8_portable_into(q: &PackedQuery, db: &Int8Db, out: &mut Top2) {
     let dp = q.dp;
     for i in 0..q.n {
         let (p, l) = (i / LANES, i % LANES);
@@ -370,6 +407,9 @@ fn top2_gemm(q: &PackedQuery, db: &[f32], nd: usize, out: &mut Top2) {
         }
     }
 }
+
+#[cfg(target_arch = "x86_64")]
+mod avx2;
 
 #[cfg(target_arch = "x86_64")]
 mod avx512 {
@@ -654,12 +694,13 @@ pub fn match_packed(q: &PackedQuery, db: &DbDescriptors, cfg: &MatchConfig, scra
     if !db.is_finite() {
         return Err(VerifyError::NonFinite("database descriptors"));
     }
-    let t = if cfg.kernel == Kernel::Int8 {
+    let t = if cfg.kernel == Kernel::Int8 && int8_is_native() {
         scratch.int8.fill(db, &mut scratch.f32buf);
         top2_int8(q, &scratch.int8)
     } else {
         db.to_f32_into(&mut scratch.f32buf);
-        top2(q, &scratch.f32buf, db.len(), cfg.kernel)
+        let kernel = if cfg.kernel == Kernel::Int8 { Kernel::Auto } else { cfg.kernel };
+        top2(q, &scratch.f32buf, db.len(), kernel)
     };
     Ok(matches_from_top2(&t, cfg))
 }

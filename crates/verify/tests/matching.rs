@@ -3,7 +3,7 @@
 use ndarray::{s, Array2};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use vpr_verify::matching::{match_descriptors, matches_from_top2, top2, top2_int8, Int8Db, Kernel, MatchConfig, PackedQuery};
+use vpr_verify::matching::{match_descriptors, matches_from_top2, top2, top2_int8, top2_int8_portable, Int8Db, Kernel, MatchConfig, PackedQuery};
 use vpr_verify::quant::{quantize_i8, to_f16, DbDescriptors, I8Scale};
 use vpr_verify::synth::{perturb, random_unit};
 use vpr_verify::VerifyError;
@@ -95,6 +95,9 @@ fn kernels_agree_on_awkward_sizes() {
         let mut i8db = Int8Db::default();
         i8db.fill(&DbDescriptors::F32(db.clone()), &mut Vec::new());
         let t8 = top2_int8(&pq, &i8db);
+        // The SIMD int8 kernels (VNNI, AVX2) compute exact integer products: the same result
+        // as the portable loop, to the bit.
+        assert_eq!(t8, top2_int8_portable(&pq, &i8db), "{nq}x{nd}x{d}: int8 SIMD vs portable");
         for i in 0..nq {
             assert!((t8.q_best[i] - a.q_best[i]).abs() < 2e-2, "{nq}x{nd}x{d}: {} {}", t8.q_best[i], a.q_best[i]);
             assert!((sim(i, t8.q_arg[i] as usize) - a.q_best[i]).abs() < 4e-2);
