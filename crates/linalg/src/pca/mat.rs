@@ -97,9 +97,16 @@ impl<'a, T> MatMut<'a, T> {
     }
 }
 
-/// `gemm` parallelism: all threads of the current rayon pool.
-fn par() -> gemm::Parallelism {
-    gemm::Parallelism::Rayon(rayon::current_num_threads().max(1))
+/// `gemm` parallelism: all threads of the current rayon pool, except for small products
+/// (below ~16M multiply-adds, about a millisecond on one core). Splitting those costs more
+/// than it saves, and on a query's path — one image's local PCA, right after ONNX Runtime's
+/// threads ran — waiting for a second thread made it ~10x slower than one thread alone.
+fn par(m: usize, n: usize, k: usize) -> gemm::Parallelism {
+    if m.saturating_mul(n).saturating_mul(k) < 1 << 24 {
+        gemm::Parallelism::None
+    } else {
+        gemm::Parallelism::Rayon(rayon::current_num_threads().max(1))
+    }
 }
 
 /// `dst = (if acc { dst } else { 0 }) + beta * a * b`.
@@ -143,7 +150,7 @@ pub fn matmul<T: Real>(dst: MatMut<'_, T>, acc: bool, a: MatRef<'_, T>, b: MatRe
             false,
             false,
             false,
-            par(),
+            par(dst.rows, dst.cols, a.cols),
         );
     }
 }

@@ -98,12 +98,19 @@ pub(super) fn project(mean: &[f32], components: &Array2<f32>, x: ArrayView2<f32>
     while r0 < n {
         let r1 = (r0 + rb).min(n);
         let h = r1 - r0;
-        buf[..h * d].par_chunks_mut(d).enumerate().for_each(|(i, row)| {
+        let centre = |(i, row): (usize, &mut [f32])| {
             let src = x.row(r0 + i);
             for ((o, &v), &m) in row.iter_mut().zip(src.iter()).zip(mean) {
                 *o = v - m;
             }
-        });
+        };
+        // One image's local features (~1000 x 112) are centred on this thread: handing them to
+        // the pool costs more than the work.
+        if h * d < 1 << 20 {
+            buf[..h * d].chunks_mut(d).enumerate().for_each(centre);
+        } else {
+            buf[..h * d].par_chunks_mut(d).enumerate().for_each(centre);
+        }
         matmul(MatMut::new(&mut oflat[r0 * k..r1 * k], h, k), false, MatRef::new(&buf[..h * d], h, d), MatRef::new(cflat, k, d).t(), 1.0);
         r0 = r1;
     }
