@@ -149,6 +149,28 @@ impl Top2 {
             db_arg: vec![u32::MAX; nd],
         }
     }
+
+    /// Drop the padded query lanes the kernels work on.
+    fn truncate_queries(&mut self, n: usize) {
+        self.q_best.truncate(n);
+        self.q_second.truncate(n);
+        self.q_arg.truncate(n);
+    }
+
+    /// Database vector `j`'s best query from per-lane bests (`vb`, `va`): the largest value,
+    /// ties to the smallest query index; none when every lane is -inf.
+    fn set_db_best(&mut self, j: usize, vb: &[f32], va: &[i32]) {
+        let (mut bv, mut ba) = (f32::NEG_INFINITY, u32::MAX);
+        for (&v, &a) in vb.iter().zip(va) {
+            let a = a as u32;
+            if v > bv || (v == bv && a < ba) {
+                bv = v;
+                ba = a;
+            }
+        }
+        self.db_best[j] = bv;
+        self.db_arg[j] = if bv == f32::NEG_INFINITY { u32::MAX } else { ba };
+    }
 }
 
 /// Similarity reductions of packed queries against row-major f32 database vectors
@@ -187,9 +209,7 @@ pub fn top2(q: &PackedQuery, db: &[f32], nd: usize, kernel: Kernel) -> Top2 {
             }
         }
     }
-    out.q_best.truncate(q.n);
-    out.q_second.truncate(q.n);
-    out.q_arg.truncate(q.n);
+    out.truncate_queries(q.n);
     out
 }
 
@@ -300,9 +320,7 @@ pub fn top2_int8(q: &PackedQuery, db: &Int8Db) -> Top2 {
         #[cfg(not(target_arch = "x86_64"))]
         top2_int8_portable_into(q, db, &mut out);
     }
-    out.q_best.truncate(q.n);
-    out.q_second.truncate(q.n);
-    out.q_arg.truncate(q.n);
+    out.truncate_queries(q.n);
     out
 }
 
@@ -311,9 +329,7 @@ pub fn top2_int8_portable(q: &PackedQuery, db: &Int8Db) -> Top2 {
     assert_eq!(db.dp, q.dp, "padded dimensions differ");
     let mut out = Top2::new(q.n_panels * LANES, db.n);
     top2_int8_portable_into(q, db, &mut out);
-    out.q_best.truncate(q.n);
-    out.q_second.truncate(q.n);
-    out.q_arg.truncate(q.n);
+    out.truncate_queries(q.n);
     out
 }
 
@@ -405,6 +421,18 @@ fn top2_gemm(q: &PackedQuery, db: &[f32], nd: usize, out: &mut Top2) {
             out.db_best[j] = b;
             out.db_arg[j] = a;
         }
+    }
+}
+
+/// The `rows` database rows of one register block starting at row `j0` (row stride `stride`):
+/// straight from `src` when the block is full, else a zero-padded copy in `pad` (`block` rows).
+fn block_rows<T: Copy + Default>(src: &[T], j0: usize, rows: usize, block: usize, stride: usize, pad: &mut [T]) -> *const T {
+    if rows == block {
+        src[j0 * stride..].as_ptr()
+    } else {
+        pad.fill(T::default());
+        pad[..rows * stride].copy_from_slice(&src[j0 * stride..(j0 + rows) * stride]);
+        pad.as_ptr()
     }
 }
 
@@ -555,16 +583,7 @@ mod avx512 {
             let mut va = [0i32; LANES];
             _mm512_storeu_ps(vb.as_mut_ptr(), st.best[r]);
             _mm512_storeu_si512(va.as_mut_ptr() as *mut _, st.arg[r]);
-            let (mut bv, mut ba) = (f32::NEG_INFINITY, u32::MAX);
-            for l in 0..LANES {
-                let (v, a) = (vb[l], va[l] as u32);
-                if v > bv || (v == bv && a < ba) {
-                    bv = v;
-                    ba = a;
-                }
-            }
-            out.db_best[j0 + r] = bv;
-            out.db_arg[j0 + r] = if bv == f32::NEG_INFINITY { u32::MAX } else { ba };
+            out.set_db_best(j0 + r, &vb, &va);
         }
     }
 
@@ -584,13 +603,7 @@ mod avx512 {
         for j0 in (0..nd).step_by(ROWS) {
             let rows = ROWS.min(nd - j0);
             // Database rows of this block (zero-padded copy for the last, partial one).
-            let x: *const f32 = if rows == ROWS {
-                db.as_ptr().add(j0 * d)
-            } else {
-                pad.fill(0.0);
-                pad[..rows * d].copy_from_slice(&db[j0 * d..(j0 + rows) * d]);
-                pad.as_ptr()
-            };
+            let x = super::block_rows(db, j0, rows, ROWS, d, &mut pad);
             let mut st = fresh_state();
             for p in (0..q.n_panels).step_by(2) {
                 let acc = dot_block(x, d, pan.add(p * d * LANES), pan.add((p + 1) * d * LANES));
@@ -611,13 +624,7 @@ mod avx512 {
         let qsc = q.scales.as_ptr();
         for j0 in (0..nd).step_by(ROWS) {
             let rows = ROWS.min(nd - j0);
-            let x: *const i8 = if rows == ROWS {
-                db.codes.as_ptr().add(j0 * dp)
-            } else {
-                pad.fill(0);
-                pad[..rows * dp].copy_from_slice(&db.codes[j0 * dp..(j0 + rows) * dp]);
-                pad.as_ptr()
-            };
+            let x = super::block_rows(&db.codes, j0, rows, ROWS, dp, &mut pad);
             let mut corr = [_mm512_setzero_si512(); ROWS];
             let mut sc = [_mm512_setzero_ps(); ROWS];
             for r in 0..rows {

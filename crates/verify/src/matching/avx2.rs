@@ -69,13 +69,7 @@ pub(super) unsafe fn top2_i8(q: &PackedQuery, db: &Int8Db, out: &mut Top2) {
     let n_panels = q.n.div_ceil(LANES);
     for j0 in (0..nd).step_by(ROWS) {
         let rows = ROWS.min(nd - j0);
-        let x: *const i8 = if rows == ROWS {
-            db.codes.as_ptr().add(j0 * dp)
-        } else {
-            pad.fill(0);
-            pad[..rows * dp].copy_from_slice(&db.codes[j0 * dp..(j0 + rows) * dp]);
-            pad.as_ptr()
-        };
+        let x = super::block_rows(&db.codes, j0, rows, ROWS, dp, &mut pad);
         let mut sc = [_mm256_setzero_ps(); ROWS];
         for (r, s) in sc.iter_mut().enumerate().take(rows) {
             *s = _mm256_set1_ps(db.scales[j0 + r]);
@@ -117,7 +111,7 @@ pub(super) unsafe fn top2_i8(q: &PackedQuery, db: &Int8Db, out: &mut Top2) {
                 _mm256_storeu_si256(qa.add(off) as *mut _, a);
             }
         }
-        // Merge the lanes of each row: the largest value, ties to the smallest query index.
+        // Merge the lanes of each row.
         for r in 0..rows {
             let mut vb = [0.0f32; 16];
             let mut va = [0i32; 16];
@@ -125,16 +119,7 @@ pub(super) unsafe fn top2_i8(q: &PackedQuery, db: &Int8Db, out: &mut Top2) {
                 _mm256_storeu_ps(vb.as_mut_ptr().add(c * 8), best[r][c]);
                 _mm256_storeu_si256(va.as_mut_ptr().add(c * 8) as *mut _, arg[r][c]);
             }
-            let (mut bv, mut ba) = (f32::NEG_INFINITY, u32::MAX);
-            for l in 0..16 {
-                let (v, a) = (vb[l], va[l] as u32);
-                if v > bv || (v == bv && a < ba) {
-                    bv = v;
-                    ba = a;
-                }
-            }
-            out.db_best[j0 + r] = bv;
-            out.db_arg[j0 + r] = if bv == f32::NEG_INFINITY { u32::MAX } else { ba };
+            out.set_db_best(j0 + r, &vb, &va);
         }
     }
 }
