@@ -3,6 +3,7 @@
 //! printed as tables with ratios. The Python sides are embedded scripts ([`scripts`]).
 
 pub mod backbone;
+pub mod crop;
 pub mod kmeans_pca;
 pub mod query;
 pub mod scale;
@@ -30,6 +31,8 @@ pub enum BenchCmd {
     Verify(verify::BenchVerifyArgs),
     /// Peak memory and wall time of training, evaluating and indexing against database size.
     Scale(scale::ScaleArgs),
+    /// Panorama -> perspective views beside py360convert: time and pixel differences.
+    Crop(crop::BenchCropArgs),
 }
 
 #[derive(Args)]
@@ -89,6 +92,7 @@ pub fn run(home: &Path, cmd: BenchCmd) -> Result<()> {
         BenchCmd::Query(a) => query::query(home, a),
         BenchCmd::Scale(a) => scale::scale(a),
         BenchCmd::Verify(a) => verify::verify_bench(a),
+        BenchCmd::Crop(a) => crop::crop_bench(a),
         BenchCmd::Kmeans(a) => {
             let cfg = kmeans_pca::KMeansBenchConfig {
                 n_points: a.points,

@@ -10,6 +10,7 @@ const SCRIPTS: &[(&str, &str)] = &[
     ("numpy_pca.py", include_str!("../scripts/numpy_pca.py")),
     ("faiss_search.py", include_str!("../scripts/faiss_search.py")),
     ("opencv_verify.py", include_str!("../scripts/opencv_verify.py")),
+    ("py360_crop.py", include_str!("../scripts/py360_crop.py")),
 ];
 
 static DIR: OnceLock<tempfile::TempDir> = OnceLock::new();

@@ -1,6 +1,7 @@
 //! `vpr`: visual place recognition from the command line.
 
 mod classify;
+mod dataset_cmd;
 mod demo;
 mod eval;
 mod features;
@@ -52,6 +53,11 @@ enum Cmd {
     Demo(demo::DemoArgs),
     /// Local features of images, written as .npz (descriptors, xy, scale, score) per image.
     Features(features::FeaturesArgs),
+    /// Build a geo-tagged database: plan points over an area, crop panoramas, import EXIF photos.
+    Dataset {
+        #[command(subcommand)]
+        cmd: dataset_cmd::DatasetCmd,
+    },
     /// Build, extend and inspect an index of database images.
     Index {
         #[command(subcommand)]
@@ -76,6 +82,7 @@ fn main() {
         Cmd::Demo(a) => demo::run(&home, a),
         Cmd::Classify(a) => classify::run(&home, a),
         Cmd::Features(a) => features::run(&home, a),
+        Cmd::Dataset { cmd } => dataset_cmd::run(cmd),
         Cmd::Index { cmd } => index_cmd::run(&home, cmd),
         Cmd::Query(a) => query::run(&home, a),
         Cmd::Serve(a) => serve::run(&home, a),

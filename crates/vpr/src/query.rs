@@ -35,6 +35,28 @@ struct QueryResult<'a> {
     error: Option<String>,
     #[serde(flatten, skip_serializing_if = "Option::is_none")]
     located: Option<&'a Located>,
+    /// The photo's own EXIF GPS, when its camera wrote one, and how far the estimate is from it.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    exif_gps: Option<ExifTruth>,
+}
+
+#[derive(serde::Serialize, Clone, Copy)]
+struct ExifTruth {
+    lat: f64,
+    lon: f64,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    estimate_error_m: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    top1_error_m: Option<f64>,
+}
+
+/// Where the photo's own EXIF says it was taken, against the estimate and the first match: a
+/// photo with GPS is its own ground truth.
+fn exif_truth(path: &Path, l: &Located) -> Option<ExifTruth> {
+    let (lat, lon) = vpr_collect::exif::read_file(path).ok()??.position()?;
+    let estimate_error_m = l.estimate.as_ref().map(|e| vpr_geo::haversine(e.lat, e.lon, lat, lon));
+    let top1_error_m = l.matches.first().and_then(|m| Some(vpr_geo::haversine(m.place.lat?, m.place.lon?, lat, lon)));
+    Some(ExifTruth { lat, lon, estimate_error_m, top1_error_m })
 }
 
 pub fn run(home: &Path, a: QueryArgs) -> Result<()> {
@@ -57,7 +79,8 @@ pub fn run(home: &Path, a: QueryArgs) -> Result<()> {
         let q = p.display().to_string();
         match r {
             Ok(l) => {
-                print_one(&q, l);
+                let truth = exif_truth(p, l);
+                print_one(&q, l, truth);
                 for m in &l.matches {
                     let p = &m.place;
                     let dist = match (&l.estimate, p.lat, p.lon) {
@@ -67,12 +90,12 @@ pub fn run(home: &Path, a: QueryArgs) -> Result<()> {
                     let opt = |v: Option<f64>| v.map(|x| format!("{x:.7}")).unwrap_or_default();
                     csv.push_str(&format!("{},{},{},{},{:.6},{},{},{dist}\n", field(&q), m.rank, field(&p.id), field(&p.path), m.score, opt(p.lat), opt(p.lon)));
                 }
-                out.push(QueryResult { query: q, error: None, located: Some(l) });
+                out.push(QueryResult { query: q, error: None, located: Some(l), exif_gps: truth });
             }
             Err(e) => {
                 failed += 1;
                 eprintln!("{q}: {e:#}");
-                out.push(QueryResult { query: q, error: Some(format!("{e:#}")), located: None });
+                out.push(QueryResult { query: q, error: Some(format!("{e:#}")), located: None, exif_gps: None });
             }
         }
     }
@@ -88,7 +111,7 @@ pub fn run(home: &Path, a: QueryArgs) -> Result<()> {
     Ok(())
 }
 
-fn print_one(q: &str, l: &Located) {
+fn print_one(q: &str, l: &Located, truth: Option<ExifTruth>) {
     println!("{q}");
     match &l.estimate {
         Some(e) => {
@@ -99,6 +122,10 @@ fn print_one(q: &str, l: &Located) {
             );
         }
         None => println!("  estimate   none (the matches carry no lat/lon)"),
+    }
+    if let Some(t) = truth {
+        let m = |v: Option<f64>| v.map_or("-".to_string(), |d| format!("{d:.1} m"));
+        println!("  photo GPS  {:.6}, {:.6} (its EXIF): estimate off by {}, top-1 by {}", t.lat, t.lon, m(t.estimate_error_m), m(t.top1_error_m));
     }
     for m in &l.matches {
         let at = match (m.place.lat, m.place.lon, m.place.frame) {
