@@ -7,11 +7,13 @@
 //! * [`panoramas`]: a folder of panoramas to a folder of views with its `database.csv`,
 //!   resumable.
 //! * [`photos`] and [`exif`]: phone photos placed by the GPS their camera wrote into EXIF.
+//! * [`fetch`]: imagery near each plan point from Mapillary or Google Street View, resumable.
 //!
 //! Every output is a `database.csv` that `vpr index build --dataset` and `vpr eval` read as it is.
 
 pub mod crop;
 pub mod exif;
+pub mod fetch;
 pub mod panoramas;
 pub mod photos;
 pub mod plan;

@@ -20,6 +20,40 @@ pub enum DatasetCmd {
     /// Phone photos placed by their EXIF GPS: a database.csv (photos without GPS are listed and
     /// skipped).
     Import(ImportArgs),
+    /// Images near each plan point from Mapillary (MAPILLARY_ACCESS_TOKEN) or Google Street View
+    /// (GOOGLE_MAPS_API_KEY): views + database.csv; an interrupted fetch resumes.
+    Fetch(FetchArgs),
+}
+
+#[derive(Args)]
+pub struct FetchArgs {
+    /// mapillary or streetview.
+    #[arg(long)]
+    source: vpr_collect::fetch::Source,
+    /// Points to fetch around (`vpr dataset plan`'s CSV, or any CSV with lat/lon).
+    #[arg(long)]
+    plan: PathBuf,
+    /// Metres around each point to look for images.
+    #[arg(long, default_value_t = 10.0)]
+    radius: f64,
+    /// Mapillary: at most this many images per point.
+    #[arg(long, default_value_t = 20)]
+    per_point: usize,
+    /// Street View: views per panorama (headings evenly spaced from north).
+    #[arg(long, default_value_t = 8)]
+    yaws: usize,
+    /// Street View: degrees above the horizon.
+    #[arg(long, default_value_t = 10.0, allow_hyphen_values = true)]
+    pitch: f64,
+    /// Street View: horizontal field of view, degrees.
+    #[arg(long, default_value_t = 90.0)]
+    fov: f64,
+    /// Street View: view side in pixels (the Static API serves at most 640).
+    #[arg(long, default_value_t = 640)]
+    size: u32,
+    /// Output folder: images/, database.csv, fetch-journal.jsonl (and panoramas/ for Mapillary).
+    #[arg(long)]
+    out: PathBuf,
 }
 
 #[derive(Args)]
@@ -94,6 +128,7 @@ pub fn run(cmd: DatasetCmd) -> Result<()> {
         DatasetCmd::Plan(a) => plan(a),
         DatasetCmd::Crop(a) => crop(a),
         DatasetCmd::Import(a) => import(a),
+        DatasetCmd::Fetch(a) => fetch(a),
     }
 }
 
@@ -190,5 +225,52 @@ fn import(a: ImportArgs) -> Result<()> {
         println!("note: {} headings are relative to magnetic north (written as the camera gave them)", r.magnetic_headings);
     }
     println!("wrote {} (index it with `vpr index build --dataset {}`)", r.csv.display(), a.out.display());
+    Ok(())
+}
+
+fn fetch(a: FetchArgs) -> Result<()> {
+    use vpr_collect::fetch::{read_plan, FetchConfig};
+    let key = std::env::var(a.source.key_env()).unwrap_or_default();
+    if key.trim().is_empty() {
+        bail!("set {} to your credential (it is read from the environment only, never written anywhere)", a.source.key_env());
+    }
+    let mut cfg = FetchConfig::new(a.source, key);
+    if let Ok(base) = std::env::var(a.source.base_env()) {
+        cfg.base_url = base;
+    }
+    cfg.radius_m = a.radius;
+    cfg.per_point = a.per_point.max(1);
+    cfg.yaws = a.yaws.max(1);
+    cfg.pitch_deg = a.pitch;
+    cfg.fov_deg = a.fov;
+    cfg.size = a.size;
+    let plan = read_plan(&a.plan).map_err(|e| anyhow::anyhow!(e))?;
+    let bar = crate::inputs::progress(plan.len(), "fetch");
+    let started = std::time::Instant::now();
+    let r = vpr_collect::fetch::fetch(&plan, cfg, &a.out, |_, _| bar.inc(1)).map_err(|e| anyhow::anyhow!(e))?;
+    bar.finish_and_clear();
+    for (p, why) in &r.failed {
+        eprintln!("point {p}: {why}");
+    }
+    println!(
+        "{} points fetched, {} done by an earlier run, {} failed (a rerun retries them); {} new images, {} duplicates skipped, {} retries, in {:.1} s",
+        r.points_done,
+        r.points_skipped,
+        r.failed.len(),
+        r.images_new,
+        r.duplicates,
+        r.retries,
+        started.elapsed().as_secs_f64()
+    );
+    println!("{} views in {}", r.images_total, a.out.join("database.csv").display());
+    if r.panoramas_total > 0 {
+        println!(
+            "{} panoramas in {} (cut them into views with `vpr dataset crop {} --positions {} --out DIR`)",
+            r.panoramas_total,
+            a.out.join("panoramas.csv").display(),
+            a.out.join("panoramas").display(),
+            a.out.join("panoramas.csv").display()
+        );
+    }
     Ok(())
 }

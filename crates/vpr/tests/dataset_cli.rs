@@ -83,3 +83,40 @@ fn a_plan_of_the_daejeon520_box_writes_points_and_a_picture() {
     assert!(!o.status.success());
     assert!(text(&o).contains("1,2,3"), "{}", text(&o));
 }
+
+#[path = "../../collect/tests/mock/mod.rs"]
+mod mock;
+
+#[test]
+fn a_street_view_fetch_from_a_mock_service_is_indexed_as_it_is() {
+    let m = mock::start();
+    let t = tempfile::tempdir().unwrap();
+    let plan = t.path().join("plan.csv");
+    let o = run(&["dataset", "plan", "--area", "55.6980,13.1950,55.6990,13.1960", "--spacing", "40", "--out", s(&plan)]);
+    assert!(o.status.success(), "{}", text(&o));
+    let out = t.path().join("sv");
+    let fetch_into = |key: &str, out: &std::path::Path| {
+        common::vpr()
+            .args(["dataset", "fetch", "--source", "streetview", "--plan", s(&plan), "--yaws", "4", "--out", s(out)])
+            .env("GOOGLE_MAPS_API_KEY", key)
+            .env("VPR_STREETVIEW_URL", &m.base)
+            .output()
+            .unwrap()
+    };
+    let o = fetch_into(mock::KEY, &out);
+    assert!(o.status.success(), "{}", text(&o));
+    assert!(!text(&o).contains(mock::KEY), "the key was printed: {}", text(&o));
+    let again = fetch_into(mock::KEY, &out);
+    assert!(text(&again).contains("0 points fetched") && text(&again).contains("0 new images"), "a rerun refetches: {}", text(&again));
+    let bad = fetch_into("nope", &t.path().join("sv-bad"));
+    assert!(!bad.status.success() && text(&bad).contains("GOOGLE_MAPS_API_KEY"), "{}", text(&bad));
+    let rows = std::fs::read_to_string(out.join("database.csv")).unwrap().lines().count() - 1;
+    assert!(rows >= 8, "{rows} views\n{}", text(&o));
+    let model = t.path().join("sv.vprm");
+    let o = run(&["train", "--images", s(&out.join("images")), "--pipeline", "gem", "--out", s(&model)]);
+    assert!(o.status.success(), "{}", text(&o));
+    let idx = t.path().join("sv.idx");
+    let o = run(&["index", "build", "--model", s(&model), "--dataset", s(&out), "--out", s(&idx)]);
+    assert!(o.status.success(), "{}", text(&o));
+    assert!(text(&o).contains(&format!("{rows} images")), "{}", text(&o));
+}
