@@ -99,8 +99,8 @@ pub struct CropArgs {
     /// One bilinear lookup per pixel instead of averaging each pixel's footprint (faster, aliased).
     #[arg(long)]
     no_antialias: bool,
-    /// JPEG quality of the views.
-    #[arg(long, default_value_t = 92)]
+    /// JPEG quality of the views (1-100).
+    #[arg(long, default_value_t = 92, value_parser = clap::value_parser!(u8).range(1..=100))]
     quality: u8,
     /// Output folder: images/ and database.csv.
     #[arg(long)]
@@ -184,10 +184,7 @@ fn crop(a: CropArgs) -> Result<()> {
     let views = vpr_collect::ring(a.yaws, a.pitch, a.fov, a.size);
     let bar = crate::inputs::progress(panos.len(), "crop");
     let started = std::time::Instant::now();
-    let r = vpr_collect::panoramas::crop_all(&panos, places.as_ref(), &views, &a.out, !a.no_antialias, a.quality, |done, _| {
-        bar.inc(1);
-        let _ = done;
-    })
+    let r = vpr_collect::panoramas::crop_all(&panos, places.as_ref(), &views, &a.out, !a.no_antialias, a.quality, |_, _| bar.inc(1))
     .map_err(|e| anyhow::anyhow!(e))?;
     bar.finish_and_clear();
     for (p, why) in &r.skipped {
