@@ -314,6 +314,32 @@ impl Journal {
     }
 }
 
+/// What a fetch has: the images on disk (from the journal and this run), appended to the journal
+/// as each arrives.
+struct Store {
+    out: PathBuf,
+    have: HashSet<String>,
+    images: Vec<ImageRecord>,
+    journal: Journal,
+    new: usize,
+    duplicates: usize,
+}
+
+impl Store {
+    fn has(&self, key: &str) -> bool {
+        self.have.contains(key)
+    }
+
+    /// Records a downloaded image (journal first, so a crash after this line keeps it).
+    fn add(&mut self, rec: ImageRecord) -> Result<(), Failure> {
+        self.journal.append(&Entry::Image(rec.clone())).map_err(Failure::Fatal)?;
+        self.have.insert(rec.key.clone());
+        self.images.push(rec);
+        self.new += 1;
+        Ok(())
+    }
+}
+
 /// File-name-safe form of a service id.
 fn safe(id: &str) -> String {
     id.chars().map(|c| if c.is_ascii_alphanumeric() || c == '-' || c == '_' { c } else { '_' }).collect()
@@ -328,10 +354,9 @@ pub fn fetch(plan: &[PlanRow], cfg: FetchConfig, out: &Path, mut progress: impl 
     for d in ["images", "panoramas"] {
         std::fs::create_dir_all(out.join(d)).map_err(|e| format!("{}: {e}", out.join(d).display()))?;
     }
-    let (mut journal, old) = Journal::open(&out.join("fetch-journal.jsonl"))?;
+    let (journal, old) = Journal::open(&out.join("fetch-journal.jsonl"))?;
     let mut done_points: HashSet<String> = HashSet::new();
-    let mut images: Vec<ImageRecord> = Vec::new();
-    let mut have: HashSet<String> = HashSet::new();
+    let mut store = Store { out: out.to_path_buf(), have: HashSet::new(), images: Vec::new(), journal, new: 0, duplicates: 0 };
     for e in old {
         match e {
             Entry::Point { point, .. } => {
@@ -339,8 +364,8 @@ pub fn fetch(plan: &[PlanRow], cfg: FetchConfig, out: &Path, mut progress: impl 
             }
             Entry::Image(r) => {
                 // Trust the journal only for files still on disk.
-                if out.join(&r.path).exists() && have.insert(r.key.clone()) {
-                    images.push(r);
+                if out.join(&r.path).exists() && store.have.insert(r.key.clone()) {
+                    store.images.push(r);
                 }
             }
         }
@@ -354,12 +379,12 @@ pub fn fetch(plan: &[PlanRow], cfg: FetchConfig, out: &Path, mut progress: impl 
             continue;
         }
         let r = match cfg.source {
-            Source::Mapillary => mapillary_point(&mut client, p, out, &mut have, &mut images, &mut journal, &mut rep),
-            Source::StreetView => streetview_point(&mut client, p, out, &mut have, &mut images, &mut journal, &mut rep),
+            Source::Mapillary => mapillary_point(&mut client, p, &mut store),
+            Source::StreetView => streetview_point(&mut client, p, &mut store),
         };
         match r {
             Ok(n) => {
-                journal.append(&Entry::Point { point: p.id.clone(), images: n })?;
+                store.journal.append(&Entry::Point { point: p.id.clone(), images: n })?;
                 rep.points_done += 1;
             }
             Err(Failure::Point(why)) => rep.failed.push((p.id.clone(), why)),
@@ -368,9 +393,11 @@ pub fn fetch(plan: &[PlanRow], cfg: FetchConfig, out: &Path, mut progress: impl 
         progress(k + 1, plan.len());
     }
     rep.retries = client.retries;
-    write_manifests(out, &images)?;
-    rep.images_total = images.iter().filter(|r| !r.is_pano).count();
-    rep.panoramas_total = images.iter().filter(|r| r.is_pano).count();
+    rep.images_new = store.new;
+    rep.duplicates = store.duplicates;
+    write_manifests(out, &store.images)?;
+    rep.images_total = store.images.iter().filter(|r| !r.is_pano).count();
+    rep.panoramas_total = store.images.iter().filter(|r| r.is_pano).count();
     Ok(rep)
 }
 
@@ -382,15 +409,7 @@ fn save(client: &mut Client, url: &str, dst: &Path) -> Result<(), Failure> {
     vpr_data::write_atomic(dst, &body).map_err(|e| Failure::Fatal(format!("{}: cannot write: {e}", dst.display())))
 }
 
-fn mapillary_point(
-    client: &mut Client,
-    p: &PlanRow,
-    out: &Path,
-    have: &mut HashSet<String>,
-    images: &mut Vec<ImageRecord>,
-    journal: &mut Journal,
-    rep: &mut FetchReport,
-) -> Result<usize, Failure> {
+fn mapillary_point(client: &mut Client, p: &PlanRow, store: &mut Store) -> Result<usize, Failure> {
     let dlat = client.cfg.radius_m / 111_320.0;
     let dlon = client.cfg.radius_m / (111_320.0 * p.lat.to_radians().cos().max(1e-6));
     let url = format!(
@@ -414,8 +433,8 @@ fn mapillary_point(
             _ => return Err(malformed("an image without an id")),
         };
         let key = format!("mly:{id}");
-        if have.contains(&key) {
-            rep.duplicates += 1;
+        if store.has(&key) {
+            store.duplicates += 1;
             continue;
         }
         let geom = item.get("computed_geometry").filter(|g| !g.is_null()).or_else(|| item.get("geometry"));
@@ -434,7 +453,7 @@ fn mapillary_point(
             other => other.to_string(),
         });
         let rel = format!("{}/mly_{}.jpg", if is_pano { "panoramas" } else { "images" }, safe(&id));
-        save(client, thumb, &out.join(&rel))?;
+        save(client, thumb, &store.out.join(&rel))?;
         let rec = ImageRecord {
             key: key.clone(),
             path: rel,
@@ -448,24 +467,13 @@ fn mapillary_point(
             licence: "CC BY-SA 4.0".into(),
             attribution: format!("Mapillary contributors, image {id} (https://www.mapillary.com/app/?pKey={id})"),
         };
-        journal.append(&Entry::Image(rec.clone())).map_err(Failure::Fatal)?;
-        have.insert(key);
-        images.push(rec);
-        rep.images_new += 1;
+        store.add(rec)?;
         n += 1;
     }
     Ok(n)
 }
 
-fn streetview_point(
-    client: &mut Client,
-    p: &PlanRow,
-    out: &Path,
-    have: &mut HashSet<String>,
-    images: &mut Vec<ImageRecord>,
-    journal: &mut Journal,
-    rep: &mut FetchReport,
-) -> Result<usize, Failure> {
+fn streetview_point(client: &mut Client, p: &PlanRow, store: &mut Store) -> Result<usize, Failure> {
     let base = client.cfg.base_url.trim_end_matches('/').to_string();
     let key = client.cfg.key.clone();
     let url = format!("{base}/maps/api/streetview/metadata?location={:.7},{:.7}&radius={:.0}&source=outdoor&key={key}", p.lat, p.lon, client.cfg.radius_m.max(1.0));
@@ -497,14 +505,14 @@ fn streetview_point(
     let mut n = 0;
     let yaws = client.cfg.yaws.max(1);
     let headings: Vec<f64> = (0..yaws).map(|k| 360.0 * k as f64 / yaws as f64).collect();
-    if headings.iter().all(|h| have.contains(&format!("sv:{pano}:{h:.1}"))) {
+    if headings.iter().all(|h| store.has(&format!("sv:{pano}:{h:.1}"))) {
         // An earlier point (or run) found the same panorama.
-        rep.duplicates += 1;
+        store.duplicates += 1;
         return Ok(0);
     }
     for &heading in &headings {
         let ikey = format!("sv:{pano}:{heading:.1}");
-        if have.contains(&ikey) {
+        if store.has(&ikey) {
             continue;
         }
         let (c, s) = (&client.cfg, client.cfg.size);
@@ -513,7 +521,7 @@ fn streetview_point(
             c.pitch_deg, c.fov_deg
         );
         let rel = format!("images/sv_{}_h{:03}.jpg", safe(&pano), heading.round() as i64);
-        save(client, &img, &out.join(&rel))?;
+        save(client, &img, &store.out.join(&rel))?;
         let rec = ImageRecord {
             key: ikey.clone(),
             path: rel,
@@ -527,10 +535,7 @@ fn streetview_point(
             licence: "Google Maps Platform Terms of Service".into(),
             attribution: copyright.clone(),
         };
-        journal.append(&Entry::Image(rec.clone())).map_err(Failure::Fatal)?;
-        have.insert(ikey);
-        images.push(rec);
-        rep.images_new += 1;
+        store.add(rec)?;
         n += 1;
     }
     Ok(n)

@@ -39,18 +39,10 @@ pub struct FetchArgs {
     /// Mapillary: at most this many images per point.
     #[arg(long, default_value_t = 20)]
     per_point: usize,
-    /// Street View: views per panorama (headings evenly spaced from north).
-    #[arg(long, default_value_t = 8)]
-    yaws: usize,
-    /// Street View: degrees above the horizon.
-    #[arg(long, default_value_t = 10.0, allow_hyphen_values = true)]
-    pitch: f64,
-    /// Street View: horizontal field of view, degrees.
-    #[arg(long, default_value_t = 90.0)]
-    fov: f64,
-    /// Street View: view side in pixels (the Static API serves at most 640).
-    #[arg(long, default_value_t = 640)]
-    size: u32,
+    /// Street View: the views of each panorama (headings from north; the Static API serves at
+    /// most 640 px).
+    #[command(flatten)]
+    view: ViewArgs,
     /// Output folder: images/, database.csv, fetch-journal.jsonl (and panoramas/ for Mapillary).
     #[arg(long)]
     out: PathBuf,
@@ -84,7 +76,24 @@ pub struct CropArgs {
     /// the compass heading of each panorama's centre column. Default: each panorama's EXIF GPS.
     #[arg(long)]
     positions: Option<PathBuf>,
-    /// Views per panorama, evenly spaced in yaw from the centre column.
+    /// The views of each panorama (yaws from its centre column).
+    #[command(flatten)]
+    view: ViewArgs,
+    /// One bilinear lookup per pixel instead of averaging each pixel's footprint (faster, aliased).
+    #[arg(long)]
+    no_antialias: bool,
+    /// JPEG quality of the views (1-100).
+    #[arg(long, default_value_t = 92, value_parser = clap::value_parser!(u8).range(1..=100))]
+    quality: u8,
+    /// Output folder: images/ and database.csv.
+    #[arg(long)]
+    out: PathBuf,
+}
+
+/// The perspective views cut from (or requested of) each panorama: the paper's ring by default.
+#[derive(Args)]
+pub struct ViewArgs {
+    /// Views per panorama, evenly spaced in heading.
     #[arg(long, default_value_t = 8)]
     yaws: usize,
     /// Degrees above the horizon.
@@ -96,15 +105,6 @@ pub struct CropArgs {
     /// View side in pixels (square views).
     #[arg(long, default_value_t = 640)]
     size: u32,
-    /// One bilinear lookup per pixel instead of averaging each pixel's footprint (faster, aliased).
-    #[arg(long)]
-    no_antialias: bool,
-    /// JPEG quality of the views (1-100).
-    #[arg(long, default_value_t = 92, value_parser = clap::value_parser!(u8).range(1..=100))]
-    quality: u8,
-    /// Output folder: images/ and database.csv.
-    #[arg(long)]
-    out: PathBuf,
 }
 
 #[derive(Args)]
@@ -170,8 +170,8 @@ fn plan(a: PlanArgs) -> Result<()> {
 }
 
 fn crop(a: CropArgs) -> Result<()> {
-    if a.yaws == 0 || a.yaws > 360 {
-        bail!("--yaws {}: must be 1..360", a.yaws);
+    if a.view.yaws == 0 || a.view.yaws > 360 {
+        bail!("--yaws {}: must be 1..360", a.view.yaws);
     }
     let panos = collect_images(&a.panoramas)?;
     if panos.is_empty() {
@@ -181,7 +181,7 @@ fn crop(a: CropArgs) -> Result<()> {
         Some(p) => Some(vpr_collect::panoramas::places_from_csv(p).map_err(|e| anyhow::anyhow!(e))?),
         None => None,
     };
-    let views = vpr_collect::ring(a.yaws, a.pitch, a.fov, a.size);
+    let views = vpr_collect::ring(a.view.yaws, a.view.pitch, a.view.fov, a.view.size);
     let bar = crate::inputs::progress(panos.len(), "crop");
     let started = std::time::Instant::now();
     let r = vpr_collect::panoramas::crop_all(&panos, places.as_ref(), &views, &a.out, !a.no_antialias, a.quality, |_, _| bar.inc(1))
@@ -237,10 +237,10 @@ fn fetch(a: FetchArgs) -> Result<()> {
     }
     cfg.radius_m = a.radius;
     cfg.per_point = a.per_point.max(1);
-    cfg.yaws = a.yaws.max(1);
-    cfg.pitch_deg = a.pitch;
-    cfg.fov_deg = a.fov;
-    cfg.size = a.size;
+    cfg.yaws = a.view.yaws.max(1);
+    cfg.pitch_deg = a.view.pitch;
+    cfg.fov_deg = a.view.fov;
+    cfg.size = a.view.size;
     let plan = read_plan(&a.plan).map_err(|e| anyhow::anyhow!(e))?;
     let bar = crate::inputs::progress(plan.len(), "fetch");
     let started = std::time::Instant::now();
