@@ -142,14 +142,12 @@ pub fn crop_bench(a: BenchCropArgs) -> Result<()> {
     };
     let ratio = |t: f64| py.as_ref().map_or(String::new(), |(pt, _, _)| format!("{:.2}", pt / t));
     let aa = render_all(&views, true);
-    for (label, thr, t, d) in [
-        ("vpr (FOV matched to py360convert's focal length)", 1, t_plain_1, diff(&ours)),
-        ("vpr (FOV matched to py360convert's focal length)", threads, t_plain_n, diff(&ours)),
-    ] {
-        let _ = writeln!(s, "| {label} | bilinear | {thr} | {t:.3} | {:.1} | {} | {d} |", 8.0 / t, ratio(t));
+    let (d_plain, d_aa) = (diff(&ours), diff(&aa));
+    for (thr, t) in [(1, t_plain_1), (threads, t_plain_n)] {
+        let _ = writeln!(s, "| vpr (FOV matched to py360convert's focal length) | bilinear | {thr} | {t:.3} | {:.1} | {} | {d_plain} |", 8.0 / t, ratio(t));
     }
     for (thr, t) in [(1, t_aa_1), (threads, t_aa_n)] {
-        let _ = writeln!(s, "| vpr default (antialiased) | {filt} | {thr} | {t:.3} | {:.1} | {} | {} |", 8.0 / t, ratio(t), diff(&aa));
+        let _ = writeln!(s, "| vpr default (antialiased) | {filt} | {thr} | {t:.3} | {:.1} | {} | {d_aa} |", 8.0 / t, ratio(t));
     }
     if let Some((t, backend, _)) = &py {
         let _ = writeln!(s, "| {backend} | bilinear | (see note) | {t:.3} | {:.1} | 1.00 | 0 / 0 |", 8.0 / t);

@@ -339,14 +339,21 @@ mod tests {
     }
 
     #[test]
-    fn the_seam_is_continuous() {
+    fn a_view_across_the_seam_wraps_around() {
         // A view looking backwards (yaw 180) straddles the panorama's left/right edge.
         let pano = direction_panorama(2048);
         let view = ViewSpec { yaw_deg: 180.0, pitch_deg: 0.0, fov_deg: 60.0, width: 64, height: 64 };
         let img = render(&pano, &view, true).unwrap();
-        // Left of centre red is high (azimuth near +180 from the left side means near -180..: the
-        // colour jumps 255 -> 0 exactly at the seam, a single column), and no pixel is black.
+        // No pixel is left empty.
         assert!(img.pixels().all(|p| p[0] > 0 || p[1] > 0 || p[2] > 0));
+        // Left of centre the view sees azimuths just below +180 (red near 255), right of it the
+        // panorama's other edge, just above -180 (red near 0): the view runs on across the edge.
+        let red = |cols: std::ops::Range<u32>| {
+            let n = cols.len() as f64 * 64.0;
+            cols.flat_map(|x| (0..64).map(move |y| (x, y))).map(|(x, y)| f64::from(img.get_pixel(x, y)[0])).sum::<f64>() / n
+        };
+        let (left, right) = (red(24..31), red(33..40));
+        assert!(left > 150.0 && right < 60.0, "mean red left of the seam {left}, right {right}");
     }
 
     #[test]

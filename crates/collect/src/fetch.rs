@@ -227,7 +227,8 @@ impl Client {
                 self.retries += 1;
             }
             let mut req = self.agent.get(url);
-            if self.cfg.source == Source::Mapillary {
+            // The token goes to the API only, never to the CDN hosts its thumbnail URLs name.
+            if self.cfg.source == Source::Mapillary && url.starts_with(self.cfg.base_url.as_str()) {
                 req = req.set("Authorization", &format!("OAuth {}", self.cfg.key));
             }
             match req.call() {

@@ -140,8 +140,8 @@ mod tests {
         assert_eq!(r.skipped.len(), 2);
         assert!(r.skipped.iter().any(|(p, why)| p == &png && why.contains("no EXIF")), "{:?}", r.skipped);
         assert!(r.skipped.iter().any(|(p, _)| p == &junk));
-        // The manifest reads back through the dataset importer every command uses.
-        let ds = vpr_dataset_reader(&out);
+        // The manifest has the header the dataset importer reads.
+        let ds = read_manifest(&out);
         assert_eq!(ds.len(), 29);
         assert!(out.join("images/01.jpg").exists());
         // Photos taken along one street, a few metres apart: consecutive ones within 50 m.
@@ -151,9 +151,9 @@ mod tests {
         }
     }
 
-    /// Reads the CSV back with a plain CSV reader (the vpr-dataset importer is tested on the
-    /// same file by the CLI tests).
-    fn vpr_dataset_reader(dir: &Path) -> Vec<csv::StringRecord> {
+    /// Reads the CSV back with a plain CSV reader (the CLI test indexes the same file through
+    /// the dataset importer).
+    fn read_manifest(dir: &Path) -> Vec<csv::StringRecord> {
         let mut r = csv::Reader::from_path(dir.join("database.csv")).unwrap();
         assert_eq!(r.headers().unwrap().iter().collect::<Vec<_>>(), ["path", "lat", "lon", "heading", "altitude", "time"]);
         r.records().map(|x| x.unwrap()).collect()

@@ -133,12 +133,12 @@ pub fn run(cmd: DatasetCmd) -> Result<()> {
 }
 
 fn plan(a: PlanArgs) -> Result<()> {
-    let looks_like_box = a.area.split(',').count() == 4 && a.area.split(',').all(|x| x.trim().parse::<f64>().is_ok());
-    let mut area = if looks_like_box {
-        vpr_collect::Area::parse_bbox(&a.area).map_err(|e| anyhow::anyhow!("--area: {e}"))?
-    } else {
-        let text = std::fs::read_to_string(&a.area).with_context(|| format!("{}: cannot read (expected a GeoJSON file or SOUTH,WEST,NORTH,EAST)", a.area))?;
+    // A file is GeoJSON; anything else must be a box.
+    let mut area = if std::path::Path::new(&a.area).is_file() {
+        let text = std::fs::read_to_string(&a.area).with_context(|| format!("{}: cannot read", a.area))?;
         vpr_collect::Area::from_geojson(&text).map_err(|e| anyhow::anyhow!("{}: {e}", a.area))?
+    } else {
+        vpr_collect::Area::parse_bbox(&a.area).map_err(|e| anyhow::anyhow!("--area: {e} (or the path of a GeoJSON file)"))?
     };
     if let Some(r) = &a.roads {
         let text = std::fs::read_to_string(r).with_context(|| format!("{}: cannot read", r.display()))?;
