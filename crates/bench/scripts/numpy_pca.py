@@ -1,13 +1,17 @@
 #!/usr/bin/env python3
 """numpy / scikit-learn PCA baselines for `vpr bench pca`.
 
-Usage: numpy_pca.py <x.npy> <n_components> [methods] [seed] [n_eig]
+Usage: numpy_pca.py <x.npy> <n_components> [methods] [seed] [n_eig] [target_evr]
 
 methods is a comma-separated subset of
   numpy          float64 covariance (n > d) or Gram matrix (n <= d) + np.linalg.eigh
   sklearn_full   sklearn.decomposition.PCA(svd_solver='full')
   sklearn_rand   sklearn.decomposition.PCA(svd_solver='randomized', random_state=seed)
-(default: all three). Prints one JSON object on stdout:
+  sklearn_rand_matched
+                 the same, with the fewest power iterations (and the oversampling, default 10 or
+                 k/4) that bring its explained variance within 1e-3 of the exact one: numpy's
+                 when it ran before in this call, else target_evr; the fastest such fit is reported
+(default: numpy, sklearn_full, sklearn_rand). Prints one JSON object on stdout:
 
   {"ok": true, "numpy": "2.x", "sklearn": "1.x" | null, "blas": "...",
    "n": ..., "d": ..., "results": [{"method": ..., "fit_s": ..., "eigenvalues": [...]}
@@ -56,6 +60,7 @@ def main():
     methods = sys.argv[3].split(",") if len(sys.argv) > 3 and sys.argv[3] else ["numpy", "sklearn_full", "sklearn_rand"]
     seed = int(sys.argv[4]) if len(sys.argv) > 4 else 0
     n_eig = int(sys.argv[5]) if len(sys.argv) > 5 else 10
+    target_evr = float(sys.argv[6]) if len(sys.argv) > 6 and sys.argv[6] else None
     try:
         import numpy as np
     except Exception as e:
@@ -99,6 +104,34 @@ def main():
             del xc, comps
             results.append({"method": "numpy", "fit_s": fit_s, "eigenvalues": [float(a) for a in w[:n_eig]],
                             "evr": float(w.sum() / total_var)})
+            target_evr = float(w.sum() / total_var)
+        elif m == "sklearn_rand_matched":
+            if PCA is None or target_evr is None:
+                why = "scikit-learn not installed" if PCA is None else "no exact explained variance to match"
+                results.append({"method": m, "skipped": why})
+                continue
+            best, tried = None, []
+            for over in (10, max(10, k // 4)):
+                for q in (4, 6, 9, 13, 19, 28):
+                    p = PCA(n_components=k, svd_solver="randomized", random_state=seed,
+                            iterated_power=q, n_oversamples=over)
+                    t0 = time.perf_counter()
+                    p.fit(x)
+                    fit_s = time.perf_counter() - t0
+                    evr = float(p.explained_variance_.sum() / total_var)
+                    tried.append("l={} q={}: {:.1f} s, {:+.1e}".format(k + over, q, fit_s, evr - target_evr))
+                    if best is not None and fit_s >= best["fit_s"]:
+                        break  # slower than a fit that already matched
+                    if evr >= target_evr - 1e-3:
+                        best = {"method": m, "fit_s": fit_s, "evr": evr,
+                                "eigenvalues": [float(a) for a in p.explained_variance_[:n_eig]],
+                                "route": "svd_solver=randomized l={} q={} (matched)".format(k + over, q)}
+                        break
+            if best is None:
+                results.append({"method": m, "skipped": "not within 1e-3 of exact: " + "; ".join(tried)})
+            else:
+                best["tried"] = tried
+                results.append(best)
         elif m in ("sklearn_full", "sklearn_rand"):
             if PCA is None:
                 results.append({"method": m, "skipped": "scikit-learn not installed"})

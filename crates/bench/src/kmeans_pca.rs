@@ -140,20 +140,20 @@ pub fn clustered_points(n: usize, d: usize, clusters: usize, noise: f32, seed: u
 }
 
 /// A matrix with a decaying spectrum like PCA inputs (VLADs, CNN
-/// activations): `rank` latent factors of strength `(1 + i)^-0.6` along
-/// random directions, plus isotropic noise of relative strength 0.05, rows
-/// L2-normalised. Deterministic for `seed`.
-pub fn low_rank_matrix(n: usize, d: usize, rank: usize, seed: u64) -> Result<Array2<f32>> {
-    let rank = rank.clamp(1, d.max(1));
+/// activations): `rank` latent factors of strength `(1 + i)^-decay` (variance
+/// `(1 + i)^-2 decay`) along random directions, plus isotropic noise of
+/// relative strength `noise`, rows L2-normalised. Deterministic for `seed`.
+pub fn low_rank_matrix(n: usize, d: usize, spectrum: &Spectrum, seed: u64) -> Result<Array2<f32>> {
+    let rank = spectrum.rank.clamp(1, d.max(1));
     let mut z = gaussian_matrix(n, rank, seed ^ 0x1);
     for mut r in z.rows_mut() {
-        r.iter_mut().enumerate().for_each(|(i, v)| *v *= (1.0 + i as f32).powf(-0.6));
+        r.iter_mut().enumerate().for_each(|(i, v)| *v *= (1.0 + i as f32).powf(-spectrum.decay));
     }
     let w = gaussian_matrix(rank, d, seed ^ 0x2) / (d as f32).sqrt();
     let mut x = par_matmul(z.view(), w.view()).map_err(|e| anyhow!("generating the PCA matrix: {e}"))?;
     drop(z);
     let noise = gaussian_matrix(n, d, seed ^ 0x3);
-    let scale = 0.05 / (d as f32).sqrt();
+    let scale = spectrum.noise / (d as f32).sqrt();
     x.axis_chunks_iter_mut(Axis(0), GEN_ROWS)
         .into_par_iter()
         .zip(noise.axis_chunks_iter(Axis(0), GEN_ROWS).into_par_iter())
@@ -497,6 +497,23 @@ pub struct PcaCase {
     pub solver: PcaSolver,
 }
 
+/// The generated matrices' spectrum (see [`low_rank_matrix`]).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Spectrum {
+    /// Latent factors (default 512).
+    pub rank: usize,
+    /// Factor `i` has strength `(1 + i)^-decay` (default 0.6).
+    pub decay: f32,
+    /// Isotropic noise strength relative to a factor of strength 1 (default 0.05).
+    pub noise: f32,
+}
+
+impl Default for Spectrum {
+    fn default() -> Self {
+        Spectrum { rank: 512, decay: 0.6, noise: 0.05 }
+    }
+}
+
 /// Parameters of [`pca_bench`].
 #[derive(Debug, Clone, PartialEq)]
 pub struct PcaBenchConfig {
@@ -504,8 +521,8 @@ pub struct PcaBenchConfig {
     /// 2048, VLAD whitened as in the paper, the Gram route). 10 000 x 215 040 -> 2048 (SPVP) is
     /// `--cases 10000x215040:2048`: about 25 minutes with numpy beside it.
     pub cases: Vec<PcaCase>,
-    /// Latent factors of the generated matrices (default 512).
-    pub rank: usize,
+    /// Spectrum of the generated matrices.
+    pub spectrum: Spectrum,
     /// Threads for both sides; 0 = one per core (default 0).
     pub threads: usize,
     /// Seed of the data and of the randomised solvers (default 0).
@@ -520,6 +537,10 @@ pub struct PcaBenchConfig {
     pub python: String,
     /// Run the Python baselines (default true).
     pub baselines: bool,
+    /// Which of them, by the script's names (`numpy`, `sklearn_full`, `sklearn_rand`,
+    /// `sklearn_rand_matched`; default all four, the exact ones only under
+    /// [`PcaBenchConfig::exact_baseline_limit`]).
+    pub methods: Vec<String>,
 }
 
 impl Default for PcaBenchConfig {
@@ -529,13 +550,14 @@ impl Default for PcaBenchConfig {
                 PcaCase { n: 20_000, dim: 1024, n_components: 256, solver: PcaSolver::Auto },
                 PcaCase { n: 10_000, dim: 10_240, n_components: 2048, solver: PcaSolver::Auto },
             ],
-            rank: 512,
+            spectrum: Spectrum::default(),
             threads: 0,
             seed: 0,
             n_eig_check: 10,
             exact_baseline_limit: 10_000,
             python: "python3".into(),
             baselines: true,
+            methods: ["numpy", "sklearn_full", "sklearn_rand", "sklearn_rand_matched"].map(String::from).to_vec(),
         }
     }
 }
@@ -582,7 +604,7 @@ pub fn pca_bench(cfg: &PcaBenchConfig) -> Result<String> {
     for case in &cfg.cases {
         let (n, d, k) = (case.n, case.dim, case.n_components);
         let label = format!("{n}x{d}->{k}");
-        let x = pool.install(|| low_rank_matrix(n, d, cfg.rank, cfg.seed))?;
+        let x = pool.install(|| low_rank_matrix(n, d, &cfg.spectrum, cfg.seed))?;
         let pcfg = PcaConfig { solver: case.solver, ..PcaConfig::new(k, false, cfg.seed) };
         let (fit_s, pca) = pool.install(|| -> Result<_> {
             let t = Instant::now();
@@ -605,12 +627,15 @@ pub fn pca_bench(cfg: &PcaBenchConfig) -> Result<String> {
             continue;
         }
         let exact_ok = n.min(d) <= cfg.exact_baseline_limit;
+        let wanted = |m: &str| cfg.methods.iter().any(|x| x == m);
         let mut methods = vec![];
         if exact_ok {
-            methods.push("numpy");
-            methods.push("sklearn_full");
+            methods.extend(["numpy", "sklearn_full"].into_iter().filter(|m| wanted(m)));
         }
-        methods.push("sklearn_rand");
+        methods.extend(["sklearn_rand", "sklearn_rand_matched"].into_iter().filter(|m| wanted(m)));
+        if methods.is_empty() {
+            continue;
+        }
         let dir = tempfile::tempdir().context("creating a temporary directory")?;
         let npy = dir.path().join("pca_matrix.npy");
         write_npy(&npy, x.view())?;
@@ -621,6 +646,9 @@ pub fn pca_bench(cfg: &PcaBenchConfig) -> Result<String> {
             methods.join(","),
             cfg.seed.to_string(),
             neig.to_string(),
+            // The explained variance the matched baseline must reach within 1e-3 when numpy's
+            // exact one is not computed in the same call: vpr's (exact to ~1e-4).
+            our_evr.to_string(),
         ];
         match run_python(&cfg.python, &script("numpy_pca.py"), &args, threads) {
             PyOutcome::Ok(v) => {
@@ -638,6 +666,7 @@ pub fn pca_bench(cfg: &PcaBenchConfig) -> Result<String> {
                         "numpy" => ("numpy", if n > d { "f64 covariance + eigh" } else { "f64 gram + eigh" }),
                         "sklearn_full" => ("sklearn", "svd_solver=full"),
                         "sklearn_rand" => ("sklearn", "svd_solver=randomized"),
+                        "sklearn_rand_matched" => ("sklearn", "randomized, matched to 1e-3"),
                         other => (other, ""),
                     };
                     if let Some(why) = r["skipped"].as_str() {
@@ -648,6 +677,10 @@ pub fn pca_bench(cfg: &PcaBenchConfig) -> Result<String> {
                     let theirs: Vec<f64> =
                         r["eigenvalues"].as_array().into_iter().flatten().filter_map(|e| e.as_f64()).collect();
                     let route = r["route"].as_str().unwrap_or(route);
+                    if let Some(tried) = r["tried"].as_array() {
+                        let tried: Vec<&str> = tried.iter().filter_map(|t| t.as_str()).collect();
+                        notes.push(format!("{label}: sklearn matched, fits tried (seconds, explained variance - exact): {}.", tried.join("; ")));
+                    }
                     let their_evr = r["evr"].as_f64();
                     table.row(vec![
                         label.clone(),
@@ -686,11 +719,13 @@ pub fn pca_bench(cfg: &PcaBenchConfig) -> Result<String> {
     }
     let _ = writeln!(
         out,
-        "Data: rank-{} factors with strengths (1+i)^-0.6 plus 5% isotropic noise, rows L2-normalised, seed {}. \
+        "Data: rank-{} factors with strengths (1+i)^-{} plus {}% isotropic noise, rows L2-normalised, seed {}. \
          explained var. = variance of all k components over the total (vpr - this > 0: vpr keeps more). \
          eig rel diff = max over the top {neig} of |vpr - this| / this (variances, denominator n - 1). vpr threads: {threads}. \
          Load average before/after: {load_before} / {}.",
-        cfg.rank,
+        cfg.spectrum.rank,
+        cfg.spectrum.decay,
+        cfg.spectrum.noise * 100.0,
         cfg.seed,
         load_average()
     );
@@ -755,7 +790,7 @@ mod tests {
                 PcaCase { n: 200, dim: 30, n_components: 5, solver: PcaSolver::Auto },
                 PcaCase { n: 30, dim: 200, n_components: 5, solver: PcaSolver::Auto },
             ],
-            rank: 20,
+            spectrum: Spectrum { rank: 20, ..Default::default() },
             threads: 2,
             python: python.into(),
             ..Default::default()

@@ -62,6 +62,12 @@ pub struct PcaArgs {
     /// Skip the numpy / scikit-learn side.
     #[arg(long)]
     no_baselines: bool,
+    /// Which Python baselines to run, comma-separated: numpy (f64 covariance or Gram + eigh),
+    /// sklearn-full (svd_solver='full'), sklearn-randomized (its defaults), sklearn-matched
+    /// (randomized with the fewest power iterations that bring it within 1e-3 of the exact
+    /// explained variance) (default: all four; the exact ones only where min(N, D) <= 10,000).
+    #[arg(long, value_delimiter = ',', value_parser = ["numpy", "sklearn-full", "sklearn-randomized", "sklearn-matched"])]
+    baselines: Vec<String>,
     /// Shapes as NxD:K, comma-separated (default 20000x1024:256,10000x10240:2048; the paper's
     /// SPVP is 10000x215040:2048).
     #[arg(long, value_delimiter = ',')]
@@ -69,6 +75,15 @@ pub struct PcaArgs {
     /// Python with numpy and scikit-learn.
     #[arg(long, default_value = "python3")]
     python: String,
+    /// Latent factors of the generated matrices.
+    #[arg(long, default_value_t = 512)]
+    rank: usize,
+    /// Factor i has strength (1 + i)^-DECAY (variance (1 + i)^-2 DECAY).
+    #[arg(long, default_value_t = 0.6)]
+    decay: f32,
+    /// Isotropic noise, relative to a factor of strength 1.
+    #[arg(long, default_value_t = 0.05)]
+    noise: f32,
 }
 
 /// `NxD:K` -> a PCA case on the automatic route.
@@ -107,7 +122,21 @@ pub fn run(home: &Path, cmd: BenchCmd) -> Result<()> {
             Ok(())
         }
         BenchCmd::Pca(a) => {
-            let mut cfg = kmeans_pca::PcaBenchConfig { threads: a.threads, baselines: !a.no_baselines, python: a.python, ..Default::default() };
+            let spectrum = kmeans_pca::Spectrum { rank: a.rank, decay: a.decay, noise: a.noise };
+            let mut cfg = kmeans_pca::PcaBenchConfig { threads: a.threads, baselines: !a.no_baselines, python: a.python, spectrum, ..Default::default() };
+            if !a.baselines.is_empty() {
+                cfg.methods = a
+                    .baselines
+                    .iter()
+                    .map(|m| match m.as_str() {
+                        "sklearn-full" => "sklearn_full",
+                        "sklearn-randomized" => "sklearn_rand",
+                        "sklearn-matched" => "sklearn_rand_matched",
+                        other => other,
+                    })
+                    .map(String::from)
+                    .collect();
+            }
             if !a.cases.is_empty() {
                 cfg.cases = a.cases.iter().map(|c| parse_pca_case(c)).collect::<Result<_>>()?;
             }

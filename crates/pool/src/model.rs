@@ -365,7 +365,7 @@ pub(crate) mod tests {
         let mut rng = rand::rngs::StdRng::seed_from_u64(5);
         let (n, d) = (40, 200);
         // Four places, ten views each: views of one place are close, places far apart.
-        let x = ndarray::Array2::from_shape_fn((n, d), |(i, j)| rng.gen::<f32>() + if i % 4 == j % 4 { 3.0 } else { 0.0 });
+        let x = ndarray::Array2::from_shape_fn((n, d), |(i, j)| rng.random::<f32>() + if i % 4 == j % 4 { 3.0 } else { 0.0 });
         let dists = |p: f32| -> (f32, f32) {
             let mut cfg = vpr_linalg::pca::PcaConfig::new(n - 1, true, 0);
             cfg.whiten_power = p;

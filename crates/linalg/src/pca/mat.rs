@@ -92,6 +92,17 @@ impl<'a, T> MatMut<'a, T> {
         let len = self.data.len();
         MatMut::strided(&mut self.data[off.min(len)..], self.rows, c1 - c0, self.rs, self.cs)
     }
+    /// Rows `r0..r1`.
+    pub fn rows_range(self, r0: usize, r1: usize) -> Self {
+        assert!(r0 <= r1 && r1 <= self.rows);
+        let off = if r1 > r0 && self.cols > 0 { r0 * self.rs } else { 0 };
+        let len = self.data.len();
+        MatMut::strided(&mut self.data[off.min(len)..], r1 - r0, self.cols, self.rs, self.cs)
+    }
+    /// Reborrows the whole view mutably.
+    pub fn rb_mut(&mut self) -> MatMut<'_, T> {
+        MatMut { data: &mut *self.data, rows: self.rows, cols: self.cols, rs: self.rs, cs: self.cs }
+    }
     pub fn rb(&self) -> MatRef<'_, T> {
         MatRef { data: self.data, rows: self.rows, cols: self.cols, rs: self.rs, cs: self.cs }
     }

@@ -10,8 +10,11 @@
 //!   accumulated block by block in f32 GEMM into one f64 buffer, never from a
 //!   centred copy of X; its top-k eigenpairs come from a dense solver (side
 //!   <= 1536) or a Chebyshev-filtered subspace iteration whose work is f32
-//!   GEMM ([`eig`]). Exact to ~1e-6 in explained variance against numpy's f64
-//!   `eigh`.
+//!   GEMM ([`eig`]), which stops when the captured variance has converged to
+//!   ~1e-4 of the total (every leading component whose residual is small
+//!   stays exact; on flat VLAD spectra the directions near the k-th, which
+//!   carry almost the same variance, need not separate). Within ~1e-4 in
+//!   explained variance of numpy's f64 `eigh`; the top eigenvalues to ~1e-5.
 //! * randomised subspace iteration (Halko, Martinsson & Tropp) only when few
 //!   components are wanted (`k <= min(n, d) / 64`): on VLAD-like spectra
 //!   (flat, heavy-tailed) fixed-iteration randomised PCA — scikit-learn's

@@ -304,6 +304,9 @@ fn gram_core(
     seed: u64,
     check_input: bool,
 ) -> Result<PcaModel, String> {
+    let debug = std::env::var_os("FASTPCA_DEBUG").is_some();
+    let t0 = std::time::Instant::now();
+    let mut t_block = 0.0f64;
     let bw = block_width(n, d);
     let mut means = vec![0.0f64; d];
     let mut total_ss = 0.0f64;
@@ -315,7 +318,9 @@ fn gram_core(
         let c1 = (c0 + bw).min(d);
         let w = c1 - c0;
         let b = &mut buf[..n * w];
+        let tb = std::time::Instant::now();
         block(c0, c1, b);
+        t_block += tb.elapsed().as_secs_f64();
         if check_input {
             check_finite(b)?;
         }
@@ -327,7 +332,9 @@ fn gram_core(
     }
     drop(scratch);
     symmetrize_lower(&mut g, n);
+    let t_gram = t0.elapsed().as_secs_f64();
     let (vals, v) = sym_topk(g, n, k, seed)?;
+    let t_eig = t0.elapsed().as_secs_f64();
     // Map back: components[j] = v_j^T Xc / sqrt(λ_j) for the numerically non-zero λ_j.
     let kept = mappable(&vals, k);
     let mut vs = vec![0.0f32; kept * n];
@@ -358,15 +365,31 @@ fn gram_core(
         }
     }
     drop(buf);
+    let t_map = t0.elapsed().as_secs_f64();
     let denom = n.saturating_sub(1).max(1) as f64;
-    finish(comps, kept, k, d, &vals, denom, means, total_ss / denom)
+    let out = finish(comps, kept, k, d, &vals, denom, means, total_ss / denom);
+    if debug {
+        eprintln!(
+            "gram route: gram {t_gram:.2} s (block fill {t_block:.2} s), eig {:.2} s, map-back {:.2} s, finish {:.2} s ({kept} of {k} mapped)",
+            t_eig - t_gram,
+            t_map - t_eig,
+            t0.elapsed().as_secs_f64() - t_map
+        );
+    }
+    out
 }
 
 /// Relative eigenvalue below which a Gram-side eigenvector is not mapped back
 /// (`u = Xc^T v / sqrt(λ)` amplifies the f32 rounding of `v` by
-/// `sqrt(λ_1 / λ)`): such directions are numerically absent (rank
-/// deficiency) and are replaced by orthonormal completions.
-const MAP_BACK_MIN_REL: f64 = 1e-5;
+/// `sqrt(λ_1 / λ)`, here at most ~3e4, so a mapped row is still within ~1e-3
+/// of its direction before the rows are re-orthonormalised): such directions
+/// are numerically absent (rank deficiency) and are replaced by orthonormal
+/// completions.
+const MAP_BACK_MIN_REL: f64 = 1e-9;
+
+/// Below this relative eigenvalue the mapped-back rows are no longer
+/// orthogonal to f32 precision, so [`finish`] re-orthonormalises them.
+const ORTHONORMAL_REL: f64 = 1e-5;
 
 /// How many of the leading `k` eigenvalues are large enough to map back.
 fn mappable(vals: &[f64], k: usize) -> usize {
@@ -374,8 +397,12 @@ fn mappable(vals: &[f64], k: usize) -> usize {
     vals.iter().take(k).take_while(|&&l| top > 0.0 && l > top * MAP_BACK_MIN_REL).count()
 }
 
-/// Normalises and sign-fixes the first `kept` rows, completes the rest with
-/// orthonormal directions (eigenvalue 0), and builds the model.
+/// Normalises the first `kept` rows; when some were mapped back from small
+/// eigenvalues or `kept < k`, fills rows `kept..k` with seeded Gaussian
+/// directions and orthonormalises all `k` rows in order (Cholesky QR, so row
+/// `j` stays in the span of rows `0..=j`: the leading components are kept as
+/// they are, the rest become orthonormal completions with eigenvalue ~0);
+/// fixes each row's sign and builds the model.
 #[allow(clippy::too_many_arguments)]
 fn finish(
     mut comps: Vec<f32>,
@@ -392,13 +419,17 @@ fn finish(
         if nrm > 0.0 {
             row.iter_mut().for_each(|x| *x = (f64::from(*x) / nrm) as f32);
         }
-        fix_sign(row);
     });
+    let top = vals.first().copied().unwrap_or(0.0);
+    let weakest = if kept > 0 { vals[kept - 1] } else { 0.0 };
+    if kept < k || weakest < top * ORTHONORMAL_REL {
+        eig::gaussian_fill(&mut comps[kept * d..k * d], 0xc0de_0f_5eed ^ kept as u64);
+        // Rows of the row-major k x d buffer are the columns of this d x k view.
+        eig::cholqr(&mut MatMut::strided(&mut comps[..k * d], d, k, 1, d), &mut Vec::new(), 4)?;
+    }
+    comps[..k * d].par_chunks_mut(d).for_each(fix_sign);
     // Completed directions keep the eigensolver's (tiny) value estimates.
     let eigenvalues: Vec<f32> = (0..k).map(|i| (vals.get(i).copied().unwrap_or(0.0).max(0.0) / denom) as f32).collect();
-    if kept < k {
-        complete_rows(&mut comps, kept, k, d)?;
-    }
     Ok(PcaModel {
         mean: means.iter().map(|&m| m as f32).collect(),
         components: Array2::from_shape_vec((k, d), comps).map_err(|e| e.to_string())?,
@@ -420,37 +451,6 @@ fn fix_sign(v: &mut [f32]) {
     if v.get(best).is_some_and(|&x| x < 0.0) {
         v.iter_mut().for_each(|x| *x = -*x);
     }
-}
-
-/// Rows `kept..k` become orthonormal completions of rows `0..kept`
-/// (Gram–Schmidt on standard basis vectors, f64, twice).
-fn complete_rows(comps: &mut [f32], kept: usize, k: usize, d: usize) -> Result<(), String> {
-    let mut have = kept;
-    let mut basis = 0usize;
-    while have < k {
-        if basis >= d {
-            return Err(format!("could only build {have} of {k} orthonormal components"));
-        }
-        let mut v = vec![0.0f64; d];
-        v[basis] = 1.0;
-        basis += 1;
-        for _ in 0..2 {
-            let dots: Vec<f64> =
-                comps[..have * d].par_chunks(d).map(|r| r.iter().zip(&v).map(|(&a, b)| f64::from(a) * b).sum()).collect();
-            for (r, dot) in comps[..have * d].chunks(d).zip(dots) {
-                v.iter_mut().zip(r).for_each(|(x, &ri)| *x -= dot * f64::from(ri));
-            }
-        }
-        let nrm = v.iter().map(|x| x * x).sum::<f64>().sqrt();
-        if nrm > 0.5 {
-            for (c, x) in comps[have * d..(have + 1) * d].iter_mut().zip(&v) {
-                *c = (x / nrm) as f32;
-            }
-            fix_sign(&mut comps[have * d..(have + 1) * d]);
-            have += 1;
-        }
-    }
-    Ok(())
 }
 
 /// Top-`k` eigenpairs of the symmetric PSD `m x m` f64 matrix (consumed):

@@ -139,6 +139,51 @@ fn gram_route_iterative_matches_reference() {
     check_against(&m, &r, 1e-4, "gram/iterative");
 }
 
+/// A flat, full-rank power-law spectrum like VLAD's (variance `(1 + j)^-0.5`): the
+/// directions near the k-th carry almost the same variance, so the iterative solver stops on
+/// the explained-variance rule rather than on every residual. The captured variance must
+/// still match the exact one to 2e-4 of the total, the leading eigenvalues to 1e-4.
+#[test]
+fn gram_route_iterative_flat_spectrum() {
+    let (n, d, k) = (1700, 1800, 400);
+    let mut rng = ChaCha8Rng::seed_from_u64(21);
+    let b = Array2::from_shape_fn((d, d), |_| normal(&mut rng) / (d as f64).sqrt());
+    let z = Array2::from_shape_fn((n, d), |(_, j)| normal(&mut rng) * (1.0 + j as f64).powf(-0.25));
+    let x = z.dot(&b).mapv(|v| v as f32);
+    let r = reference(&x, k);
+    let m = fit(x.view(), k, Solver::Gram, 0).unwrap();
+    let evr_ref = r.values[..k].iter().sum::<f64>() / r.total;
+    let evr = m.explained_variance_ratio();
+    assert!(evr <= evr_ref + 1e-5 && evr > evr_ref - 2e-4, "evr {evr} vs exact {evr_ref}");
+    for j in 0..10 {
+        let (a, b) = (f64::from(m.eigenvalues[j]), r.values[j]);
+        assert!(((a - b) / b).abs() < 1e-4, "eigenvalue {j}: {a} vs {b}");
+    }
+    check_orthonormal(&m, 1e-4);
+    // The variance along the returned components is what was reported.
+    let y = project(&m.mean, &m.components, x.view());
+    let captured: f64 = y.iter().map(|&v| f64::from(v) * f64::from(v)).sum::<f64>() / (n - 1) as f64;
+    assert!((captured / r.total - evr).abs() < 1e-4, "captured {} vs reported {evr}", captured / r.total);
+}
+
+/// Components whose Gram eigenvalues are ~1e-7 of the largest (a strong low-rank signal over
+/// faint noise) are still mapped back from the Gram side and come out orthonormal.
+#[test]
+fn gram_route_maps_back_faint_directions() {
+    let x = planted(1600, 1700, 20, 0.002, 22);
+    let k = 60;
+    let r = reference(&x, k);
+    let m = fit(x.view(), k, Solver::Gram, 0).unwrap();
+    assert!(r.values[k - 1] < 1e-5 * r.values[0], "the test needs faint directions: {:e}", r.values[k - 1] / r.values[0]);
+    check_orthonormal(&m, 1e-4);
+    let evr_ref = r.values[..k].iter().sum::<f64>() / r.total;
+    assert!((m.explained_variance_ratio() - evr_ref).abs() < 1e-5, "evr {} vs {evr_ref}", m.explained_variance_ratio());
+    for j in 0..20 {
+        let (a, b) = (f64::from(m.eigenvalues[j]), r.values[j]);
+        assert!(((a - b) / b).abs() < 1e-4, "eigenvalue {j}: {a} vs {b}");
+    }
+}
+
 #[test]
 fn covariance_route_iterative_matches_reference() {
     let x = planted(1800, 1600, 30, 0.3, 4);
