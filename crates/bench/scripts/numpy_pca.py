@@ -111,7 +111,7 @@ def main():
                 results.append({"method": m, "skipped": why})
                 continue
             best, tried = None, []
-            for over in (10, max(10, k // 4)):
+            for over in sorted({10, max(10, k // 4)}):
                 for q in (4, 6, 9, 13, 19, 28):
                     p = PCA(n_components=k, svd_solver="randomized", random_state=seed,
                             iterated_power=q, n_oversamples=over)
