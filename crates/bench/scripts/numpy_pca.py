@@ -102,9 +102,9 @@ def main():
             w = w / max(n - 1, 1)
             fit_s = time.perf_counter() - t0
             del xc, comps
-            results.append({"method": "numpy", "fit_s": fit_s, "eigenvalues": [float(a) for a in w[:n_eig]],
-                            "evr": float(w.sum() / total_var)})
             target_evr = float(w.sum() / total_var)
+            results.append({"method": "numpy", "fit_s": fit_s, "eigenvalues": [float(a) for a in w[:n_eig]],
+                            "evr": target_evr})
         elif m == "sklearn_rand_matched":
             if PCA is None or target_evr is None:
                 why = "scikit-learn not installed" if PCA is None else "no exact explained variance to match"
