@@ -565,8 +565,8 @@ impl Default for PcaBenchConfig {
 /// The route [`Pca::fit_with`] takes for `solver` on an `n x d` matrix.
 fn route_name(solver: PcaSolver, n: usize, d: usize, k: usize) -> String {
     let name = |s: PcaSolver| match s {
-        PcaSolver::Covariance => "covariance (f32 GEMM blocks, f64 sum)".to_string(),
-        PcaSolver::Gram => "gram (f32 GEMM blocks, f64 sum)".to_string(),
+        PcaSolver::Covariance => "covariance (f32 GEMM blocks)".to_string(),
+        PcaSolver::Gram => "gram (f32 GEMM blocks)".to_string(),
         PcaSolver::Randomized { oversample, power_iters } => format!("randomized l={} q={power_iters}", k + oversample),
         PcaSolver::Auto => "auto".to_string(),
     };

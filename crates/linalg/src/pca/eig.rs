@@ -4,7 +4,10 @@
 //!   (f64), for small matrices or when most of the spectrum is wanted.
 //! * [`chfsi_topk`]: top-`k` eigenpairs of a large explicit symmetric PSD
 //!   matrix by Chebyshev-filtered subspace iteration with Rayleigh–Ritz and
-//!   locking (Zhou & Saad 2007). All the O(m^2) work is f32 GEMM, and so are
+//!   locking (Zhou & Saad 2007). It starts from one shifted power step of a
+//!   Gaussian block, takes each filter's first step from the Rayleigh–Ritz
+//!   step's `S Q` (no product), and runs Rayleigh–Ritz over the whole block
+//!   while few columns are locked (so no final one is needed). All the O(m^2) work is f32 GEMM, and so are
 //!   the small Rayleigh–Ritz eigenproblems (faer, f32). It iterates until every
 //!   wanted Ritz pair has a residual `||S q - θ q|| <= tol * θ_1`, or until
 //!   the variance the `k` Ritz vectors capture has converged to `ev_tol` of
@@ -19,7 +22,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 
-use super::mat::{matmul, MatMut, MatRef};
+use super::mat::{matmul, symmetric_at_b, MatMut, MatRef};
 
 /// Fills `buf` with independent standard normal samples, deterministically
 /// for a seed whatever the thread count (fixed chunks, one ChaCha stream per
@@ -145,7 +148,7 @@ pub fn cholqr(y: &mut MatMut<'_, f32>, tmp: &mut Vec<f32>, max_passes: usize) ->
     }
     let mut g32 = vec![0.0f32; c * c];
     for pass in 0..max_passes.max(1) {
-        matmul(MatMut::new(&mut g32, c, c), false, y.rb().t(), y.rb(), 1.0);
+        symmetric_at_b(&mut g32, y.rb(), y.rb());
         let diag: Vec<f64> = (0..c).map(|i| f64::from(g32[i * c + i])).collect();
         let d: Vec<f64> = diag.iter().map(|&x| if x > 0.0 && x.is_finite() { 1.0 / x.sqrt() } else { 1.0 }).collect();
         // Equilibrated Gram (unit diagonal where the column is non-zero).
@@ -290,7 +293,7 @@ pub struct ChfsiOpts {
 
 impl ChfsiOpts {
     pub fn for_k(k: usize) -> Self {
-        ChfsiOpts { guard: (k / 5).max(24), tol: 2e-5, max_outer: 40, max_degree: 12, max_ratio: 1e5, ev_tol: EV_TOL }
+        ChfsiOpts { guard: (k / 6).max(24), tol: 2e-5, max_outer: 40, max_degree: 12, max_ratio: 1e5, ev_tol: EV_TOL }
     }
 }
 
@@ -338,6 +341,12 @@ fn apply_s(s: &[f32], m: usize, dst: MatMut<'_, f32>, acc: bool, x: MatRef<'_, f
 #[allow(clippy::too_many_arguments)]
 fn apply_deflated(s: &[f32], m: usize, q: &[f32], l: usize, c0: usize, lam: &[f64], dst: MatMut<'_, f32>, acc: bool, x: MatRef<'_, f32>, beta: f32) {
     apply_s(s, m, MatMut { data: &mut *dst.data, rows: dst.rows, cols: dst.cols, rs: dst.rs, cs: dst.cs }, acc, x, beta);
+    deflate(m, q, l, c0, lam, dst, x, beta);
+}
+
+/// `dst -= beta * V Λ V^T x`: the deflation term of [`apply_deflated`] alone.
+#[allow(clippy::too_many_arguments)]
+fn deflate(m: usize, q: &[f32], l: usize, c0: usize, lam: &[f64], dst: MatMut<'_, f32>, x: MatRef<'_, f32>, beta: f32) {
     if c0 == 0 {
         return;
     }
@@ -350,6 +359,42 @@ fn apply_deflated(s: &[f32], m: usize, q: &[f32], l: usize, c0: usize, lam: &[f6
         r.iter_mut().for_each(|x| *x *= f);
     });
     matmul(dst, true, v, MatRef::new(&t, c0, c), -beta);
+}
+
+/// Smallest `x_j . z_j / x_j . x_j` over the columns of the row-major `m x l` blocks `x`, `z`.
+fn min_rayleigh_quotient(x: &[f32], z: &[f32], l: usize) -> f64 {
+    let (xz, xx) = x
+        .par_chunks(l)
+        .zip(z.par_chunks(l))
+        .fold(
+            || (vec![0.0f64; l], vec![0.0f64; l]),
+            |(mut xz, mut xx), (xr, zr)| {
+                for j in 0..l {
+                    let a = f64::from(xr[j]);
+                    xz[j] += a * f64::from(zr[j]);
+                    xx[j] += a * a;
+                }
+                (xz, xx)
+            },
+        )
+        .reduce(
+            || (vec![0.0f64; l], vec![0.0f64; l]),
+            |(mut a, mut b), (c, d)| {
+                a.iter_mut().zip(c).for_each(|(x, y)| *x += y);
+                b.iter_mut().zip(d).for_each(|(x, y)| *x += y);
+                (a, b)
+            },
+        );
+    xz.iter().zip(&xx).filter(|(_, &n)| n > 0.0).map(|(a, n)| a / n).fold(f64::INFINITY, f64::min).max(0.0)
+}
+
+/// `y = z + a * y` elementwise (whole buffers).
+fn combine_all(y: &mut [f32], z: &[f32], a: f32) {
+    y.par_chunks_mut(1 << 14).zip(z.par_chunks(1 << 14)).for_each(|(y, z)| {
+        for (y, &z) in y.iter_mut().zip(z) {
+            *y = z + a * *y;
+        }
+    });
 }
 
 /// Elementwise `dst[:, c0..c1] = a * x[:, c0..c1] + b * w[:, c0..c1]` on row-major `m x l` buffers.
@@ -374,13 +419,8 @@ fn combine(dst: &mut [f32], x: &[f32], a: f32, w: Option<(&[f32], f32)>, l: usiz
 fn rayleigh_ritz(q: &mut [f32], z: &mut [f32], m: usize, l: usize, c0: usize, tmp: &mut Vec<f32>) -> Result<Vec<f64>, String> {
     let c = l - c0;
     let mut h32 = vec![0.0f32; c * c];
-    matmul(
-        MatMut::new(&mut h32, c, c),
-        false,
-        MatRef::strided(q, m, l, l, 1).cols_range(c0, l).t(),
-        MatRef::strided(z, m, l, l, 1).cols_range(c0, l),
-        1.0,
-    );
+    // Q^T S Q is symmetric: only its upper tiles are computed.
+    symmetric_at_b(&mut h32, MatRef::strided(q, m, l, l, 1).cols_range(c0, l), MatRef::strided(z, m, l, l, 1).cols_range(c0, l));
     let (vals, w32) = sym_eig_desc_f32(&h32, c)?;
     tmp.resize(m * c, 0.0);
     for buf in [&mut *q, &mut *z] {
@@ -438,11 +478,20 @@ pub fn chfsi_topk(s: &[f32], m: usize, k: usize, opts: ChfsiOpts, seed: u64) -> 
     let debug = std::env::var_os("FASTPCA_DEBUG").is_some();
     let __t_init = std::time::Instant::now();
     let mut stats = ChfsiStats::default();
+    // Start: one shifted power step (S - c) G from a Gaussian block G, which spans what a
+    // degree-1 filter of G's own Ritz basis would (G need not be orthonormalised first).
+    // The shift c is half the smallest Rayleigh quotient of G's columns (an upper bound on
+    // the smallest Ritz value of span G, where the filter's damped interval would end), so
+    // directions far below the wanted ones are damped rather than kept.
     let mut q = vec![0.0f32; m * l];
     gaussian_fill(&mut q, seed ^ 0x5eed_c4eb);
     let mut tmp = Vec::new();
-    cholqr(&mut MatMut::new(&mut q, m, l), &mut tmp, 2)?;
     let mut z = vec![0.0f32; m * l];
+    apply_s(s, m, MatMut::new(&mut z, m, l), false, MatRef::new(&q, m, l), 1.0);
+    stats.matvec_blocks += 1.0;
+    let shift = 0.5 * min_rayleigh_quotient(&q, &z, l);
+    combine_all(&mut q, &z, -shift as f32);
+    cholqr(&mut MatMut::new(&mut q, m, l), &mut tmp, 3)?;
     apply_s(s, m, MatMut::new(&mut z, m, l), false, MatRef::new(&q, m, l), 1.0);
     stats.matvec_blocks += 1.0;
     let mut theta = rayleigh_ritz(&mut q, &mut z, m, l, 0, &mut tmp)?;
@@ -451,7 +500,8 @@ pub fn chfsi_topk(s: &[f32], m: usize, k: usize, opts: ChfsiOpts, seed: u64) -> 
     let mut y1 = vec![0.0f32; m * l];
     let mut y2 = vec![0.0f32; m * l];
     let mut nlock = 0usize;
-    let mut first = true;
+    // First column of the last Rayleigh-Ritz step (the start's covers the whole block).
+    let mut rr_from = 0usize;
     let mut max_res = f64::INFINITY;
     let mut tm = [0.0f64; 8];
     tm[6] = __t_init.elapsed().as_secs_f64();
@@ -493,7 +543,7 @@ pub fn chfsi_topk(s: &[f32], m: usize, k: usize, opts: ChfsiOpts, seed: u64) -> 
         let (e, cc) = ((b - a) / 2.0, (b + a) / 2.0);
         let xt = ((theta[nlock] - cc) / e).max(1.0 + 1e-12);
         let xk = (theta[k - 1] - cc) / e;
-        let rmax = if first { opts.max_ratio.sqrt() } else { opts.max_ratio };
+        let rmax = opts.max_ratio;
         let deg = if xk <= 1.0 {
             // The k-th Ritz value lies inside the damped interval (|T| <= 1 there), so the
             // ratio to bound is the top active value's own growth, cosh(deg acosh(xt)).
@@ -506,7 +556,6 @@ pub fn chfsi_topk(s: &[f32], m: usize, k: usize, opts: ChfsiOpts, seed: u64) -> 
                 ((rmax.ln() / per).floor() as usize).clamp(1, opts.max_degree)
             }
         };
-        first = false;
         if debug {
             eprintln!(
                 "outer {outer}: nlock {nlock} deg {deg} theta0 {:.4e} theta_k {:.4e} theta_l {:.4e} maxres/top {:.2e} res[nlock]/top {:.2e}",
@@ -525,10 +574,10 @@ pub fn chfsi_topk(s: &[f32], m: usize, k: usize, opts: ChfsiOpts, seed: u64) -> 
         let mut q_slot = 0u8; // which of (bx, by, bn) holds the locked columns: 0 = bx
         let mut sigma = e / (theta[nlock] - cc);
         let tau = 2.0 / sigma;
-        // Y = (S X - c X) * sigma / e
-        combine(&mut by, &bx, (-cc * sigma / e) as f32, None, l, c0, l);
-        apply_deflated(s, m, &lockv, l, c0, &theta, MatMut::strided(&mut by, m, l, l, 1).cols_range(c0, l), true, MatRef::strided(&bx, m, l, l, 1).cols_range(c0, l), (sigma / e) as f32);
-        stats.matvec_blocks += (l - c0) as f64 / l as f64;
+        // Y = (S X - c X) * sigma / e, where S X is the Rayleigh-Ritz step's Z
+        // (rotated with X), so the first filter step costs no product.
+        combine(&mut by, &bx, (-cc * sigma / e) as f32, Some((&z, (sigma / e) as f32)), l, c0, l);
+        deflate(m, &lockv, l, c0, &theta, MatMut::strided(&mut by, m, l, l, 1).cols_range(c0, l), MatRef::strided(&bx, m, l, l, 1).cols_range(c0, l), (sigma / e) as f32);
         for _ in 2..=deg {
             let sn = 1.0 / (tau - sigma);
             // N = (S Y - c Y) * 2 sn / e - sigma sn X
@@ -576,9 +625,12 @@ pub fn chfsi_topk(s: &[f32], m: usize, k: usize, opts: ChfsiOpts, seed: u64) -> 
         tm[2] += __t.elapsed().as_secs_f64();
         stats.matvec_blocks += (l - c0) as f64 / l as f64;
         let __t = std::time::Instant::now();
-        let th = rayleigh_ritz(&mut qv, &mut z, m, l, c0, &mut tmp)?;
+        // While few columns are locked, Rayleigh-Ritz runs over the whole block (the locked
+        // columns' S q are still in z), so that no final one is needed if this was the last.
+        rr_from = if c0 * 4 < l { 0 } else { c0 };
+        let th = rayleigh_ritz(&mut qv, &mut z, m, l, rr_from, &mut tmp)?;
         tm[3] += __t.elapsed().as_secs_f64();
-        theta[c0..].copy_from_slice(&th);
+        theta[rr_from..].copy_from_slice(&th);
         sums.push(theta[..k].iter().sum::<f64>());
         if debug {
             eprintln!("  captured variance {:.8} of the trace", sums[sums.len() - 1] / trace);
@@ -590,12 +642,13 @@ pub fn chfsi_topk(s: &[f32], m: usize, k: usize, opts: ChfsiOpts, seed: u64) -> 
         eprintln!("chfsi times: init {:.2} outer total {:.2} orth {:.2} rr-product {:.2} rr {:.2} resid+clone {:.2} project {:.2}", tm[6], tm[0], tm[1], tm[2], tm[3], tm[4], tm[5]);
     }
     let __t_fin = std::time::Instant::now();
-    // Final Rayleigh-Ritz over the whole block: the Ritz residuals are then
-    // orthogonal to every returned vector, which keeps the mapped-back Gram
-    // components orthonormal (f32: see sym_eig_desc_f32).
-    apply_s(s, m, MatMut::new(&mut z, m, l), false, MatRef::new(&q, m, l), 1.0);
-    stats.matvec_blocks += 1.0;
-    theta = rayleigh_ritz(&mut q, &mut z, m, l, 0, &mut tmp)?;
+    // The returned block must come from a Rayleigh-Ritz step over all of it: the
+    // Ritz residuals are then orthogonal to every returned vector, which keeps the
+    // mapped-back Gram components orthonormal (f32: see sym_eig_desc_f32).
+    // z = S q holds on every column (the locked ones keep theirs), so no product is needed.
+    if rr_from > 0 {
+        theta = rayleigh_ritz(&mut q, &mut z, m, l, 0, &mut tmp)?;
+    }
     stats.converged = nlock >= k || stats.ev_converged;
     stats.max_residual = if nlock >= k { opts.tol } else { max_res };
     let mut v = vec![0.0f32; m * k];

@@ -198,6 +198,51 @@ pub fn syrk_acc(g: &mut [f64], m: usize, a: MatRef<'_, f32>, scratch: &mut Vec<f
     }
 }
 
+/// `g += a a^T` accumulated in place in the row-major `m x m` f32 buffer `g`
+/// (lower triangle plus diagonal tiles, as [`syrk_acc`]). For matrices that
+/// only ever reach an f32 eigensolver: no f64 pass over `g` per block (on a
+/// 10,000 x 10,000 Gram that pass cost 1.1 s of a 5 s product) and half the
+/// memory; the extra rounding is one f32 addition per block.
+pub fn syrk_acc_f32(g: &mut [f32], m: usize, a: MatRef<'_, f32>) {
+    assert_eq!(a.rows, m);
+    assert!(g.len() >= m * m);
+    let mut i0 = 0;
+    while i0 < m {
+        let i1 = (i0 + SYRK_TILE).min(m);
+        matmul(MatMut::strided(&mut g[i0 * m..], i1 - i0, i1, m, 1), true, a.rows_range(i0, i1), a.rows_range(0, i1).t(), 1.0);
+        i0 = i1;
+    }
+}
+
+/// Column blocks of [`symmetric_at_b`]: 4 blocks of an l = 2,457 block compute 10 of
+/// 16 tiles (0.63 of the full product) while each tile stays a large GEMM.
+const SYM_BLOCK: usize = 640;
+
+/// `dst = a^T b` (row-major `c x c`) for `m x c` views whose product is known to be
+/// symmetric (`b = a`, or `b = S a` with `S` symmetric): computes the tiles on and
+/// above the diagonal and mirrors them, about 0.6x the work of the full product.
+pub fn symmetric_at_b(dst: &mut [f32], a: MatRef<'_, f32>, b: MatRef<'_, f32>) {
+    let c = a.cols;
+    assert_eq!((b.rows, b.cols), (a.rows, c));
+    assert!(dst.len() >= c * c);
+    let nb = c.div_ceil(SYM_BLOCK).max(1);
+    let bw = c.div_ceil(nb).max(1);
+    for bi in 0..nb {
+        let (i0, i1) = ((bi * bw).min(c), ((bi + 1) * bw).min(c));
+        if i0 == i1 {
+            continue;
+        }
+        // Rows i0..i1, columns i0..c: one product per block row.
+        matmul(MatMut::strided(&mut dst[i0 * c + i0..], i1 - i0, c - i0, c, 1), false, a.cols_range(i0, i1).t(), b.cols_range(i0, c), 1.0);
+    }
+    // Mirror the strict upper triangle onto the lower.
+    for i in 0..c {
+        for j in 0..i {
+            dst[i * c + j] = dst[j * c + i];
+        }
+    }
+}
+
 /// Copies the lower triangle of the row-major `m x m` matrix onto the upper.
 pub fn symmetrize_lower<T: Copy + Send + Sync>(g: &mut [T], m: usize) {
     const B: usize = 64;

@@ -29,7 +29,7 @@ use ndarray::{Array2, ArrayView2};
 use rayon::prelude::*;
 
 use super::eig;
-use super::mat::{matmul, symmetrize_lower, syrk_acc, MatMut, MatRef};
+use super::mat::{matmul, symmetrize_lower, syrk_acc, syrk_acc_f32, MatMut, MatRef};
 
 /// A fitted PCA: `y = U (x - mean)`, optionally whitened.
 #[derive(Debug, Clone, PartialEq)]
@@ -251,7 +251,11 @@ pub fn fit_gram_blocks(
 
 /// Columns per block of the Gram route: about 128 MiB of f32, 256..4096.
 fn block_width(n: usize, d: usize) -> usize {
-    (((128usize << 20) / 4) / n.max(1)).clamp(256, 4096).min(d)
+    // At most ~128 MB of f32 per block, split evenly: each block costs a pass over the
+    // f64 Gram (8 n^2 bytes read and written), so fewer, equal blocks are faster than
+    // full ones and a sliver.
+    let most = (((128usize << 20) / 4) / n.max(1)).clamp(256, 8192).min(d.max(1));
+    d.max(1).div_ceil(d.max(1).div_ceil(most))
 }
 
 /// Column means of a row-major `n x w` block (f64, fixed reduction order).
@@ -311,8 +315,7 @@ fn gram_core(
     let mut means = vec![0.0f64; d];
     let mut total_ss = 0.0f64;
     let mut buf = vec![0.0f32; n * bw];
-    let mut scratch = Vec::new();
-    let mut g = vec![0.0f64; n * n];
+    let mut g = SymAcc::new(n, k);
     let mut c0 = 0;
     while c0 < d {
         let c1 = (c0 + bw).min(d);
@@ -327,13 +330,11 @@ fn gram_core(
         let mu = block_col_means(b, n, w);
         total_ss += centre_block(b, w, &mu);
         means[c0..c1].copy_from_slice(&mu);
-        syrk_acc(&mut g, n, MatRef::new(b, n, w), &mut scratch);
+        g.add(MatRef::new(b, n, w));
         c0 = c1;
     }
-    drop(scratch);
-    symmetrize_lower(&mut g, n);
     let t_gram = t0.elapsed().as_secs_f64();
-    let (vals, v) = sym_topk(g, n, k, seed)?;
+    let (vals, v) = g.topk(seed)?;
     let t_eig = t0.elapsed().as_secs_f64();
     // Map back: components[j] = v_j^T Xc / sqrt(λ_j) for the numerically non-zero λ_j.
     let kept = mappable(&vals, k);
@@ -455,22 +456,53 @@ fn fix_sign(v: &mut [f32]) {
 
 /// Top-`k` eigenpairs of the symmetric PSD `m x m` f64 matrix (consumed):
 /// values decreasing, vectors row-major `m x k`.
-fn sym_topk(s: Vec<f64>, m: usize, k: usize, seed: u64) -> Result<(Vec<f64>, Vec<f32>), String> {
-    if s.iter().any(|x| !x.is_finite()) {
-        return Err("non-finite Gram/covariance matrix (input too large?)".into());
-    }
-    if use_dense(m, k) {
-        dense_topk_owned(s, m, k)
-    } else {
-        let s32: Vec<f32> = s.par_iter().map(|&x| x as f32).collect();
-        drop(s);
-        let (vals, v, _stats) = eig::chfsi_topk(&s32, m, k, eig::ChfsiOpts::for_k(k), seed)?;
-        Ok((vals, v))
-    }
+/// A Gram or covariance matrix summed block by block, in the precision its
+/// eigensolver works in: f64 for the dense solver (small matrices, where the
+/// exact decomposition is the point), f32 for the iterative one (whose
+/// products are f32 GEMM anyway).
+enum SymAcc {
+    Dense { g: Vec<f64>, m: usize, k: usize, scratch: Vec<f32> },
+    Iterative { g: Vec<f32>, m: usize, k: usize },
 }
 
-fn dense_topk_owned(s: Vec<f64>, m: usize, k: usize) -> Result<(Vec<f64>, Vec<f32>), String> {
-    eig::dense_topk(&s, m, k)
+impl SymAcc {
+    fn new(m: usize, k: usize) -> Self {
+        if use_dense(m, k) {
+            SymAcc::Dense { g: vec![0.0; m * m], m, k, scratch: Vec::new() }
+        } else {
+            SymAcc::Iterative { g: vec![0.0; m * m], m, k }
+        }
+    }
+
+    /// `G += a a^T` for an `m x w` block `a`.
+    fn add(&mut self, a: MatRef<'_, f32>) {
+        match self {
+            SymAcc::Dense { g, m, scratch, .. } => syrk_acc(g, *m, a, scratch),
+            SymAcc::Iterative { g, m, .. } => syrk_acc_f32(g, *m, a),
+        }
+    }
+
+    /// Top-`k` eigenpairs of the sum.
+    fn topk(self, seed: u64) -> Result<(Vec<f64>, Vec<f32>), String> {
+        const NON_FINITE: &str = "non-finite Gram/covariance matrix (input too large?)";
+        match self {
+            SymAcc::Dense { mut g, m, k, .. } => {
+                symmetrize_lower(&mut g, m);
+                if g.iter().any(|x| !x.is_finite()) {
+                    return Err(NON_FINITE.into());
+                }
+                eig::dense_topk(&g, m, k)
+            }
+            SymAcc::Iterative { mut g, m, k } => {
+                symmetrize_lower(&mut g, m);
+                if g.par_iter().any(|x| !x.is_finite()) {
+                    return Err(NON_FINITE.into());
+                }
+                let (vals, v, _stats) = eig::chfsi_topk(&g, m, k, eig::ChfsiOpts::for_k(k), seed)?;
+                Ok((vals, v))
+            }
+        }
+    }
 }
 
 fn column_means(x: ArrayView2<f32>) -> Vec<f64> {
@@ -520,20 +552,17 @@ fn covariance_route(x: ArrayView2<f32>, k: usize, seed: u64) -> Result<PcaModel,
     let means = column_means(x);
     let rb = (((128usize << 20) / 4) / d.max(1)).clamp(256, 4096).min(n);
     let mut buf = vec![0.0f32; rb * d];
-    let mut scratch = Vec::new();
-    let mut c = vec![0.0f64; d * d];
+    let mut c = SymAcc::new(d, k);
     let mut total_ss = 0.0;
     let mut r0 = 0;
     while r0 < n {
         let r1 = (r0 + rb).min(n);
         total_ss += centre_rows(x, r0, r1, &means, &mut buf);
-        syrk_acc(&mut c, d, MatRef::new(&buf[..(r1 - r0) * d], r1 - r0, d).t(), &mut scratch);
+        c.add(MatRef::new(&buf[..(r1 - r0) * d], r1 - r0, d).t());
         r0 = r1;
     }
     drop(buf);
-    drop(scratch);
-    symmetrize_lower(&mut c, d);
-    let (vals, v) = sym_topk(c, d, k, seed)?;
+    let (vals, v) = c.topk(seed)?;
     let mut comps = vec![0.0f32; k * d];
     comps.par_chunks_mut(d).enumerate().for_each(|(j, row)| {
         for (i, x) in row.iter_mut().enumerate() {
