@@ -127,6 +127,21 @@ mod tests {
         assert!(jpg.width() >= 100 && jpg.height() >= 100);
     }
 
+    /// Every extension the dataset importers list as an image (jpg, jpeg, png, webp, bmp,
+    /// tif, tiff) decodes: a real photo re-encoded losslessly comes back pixel for pixel.
+    #[test]
+    fn decodes_every_listed_image_format() {
+        let png = load_rgb(&shared("tokyo-pair/database/tokyo_db.png"), ImageLimits::default()).unwrap();
+        for (ext, format) in [("bmp", image::ImageFormat::Bmp), ("tif", image::ImageFormat::Tiff), ("tiff", image::ImageFormat::Tiff), ("webp", image::ImageFormat::WebP)] {
+            let mut bytes = std::io::Cursor::new(Vec::new());
+            png.write_to(&mut bytes, format).unwrap();
+            let (_d, p) = tmp(&format!("photo.{ext}"), bytes.get_ref());
+            let back = load_rgb(&p, ImageLimits::default()).unwrap_or_else(|e| panic!("{ext}: {e}"));
+            assert_eq!((back.width(), back.height()), (640, 480), "{ext}");
+            assert!(back.as_raw() == png.as_raw(), "{ext}: pixels differ after a lossless round trip");
+        }
+    }
+
     #[test]
     fn bad_inputs_are_named_errors() {
         let real = std::fs::read(shared("imagenet-sanity/dog.jpg")).unwrap();
