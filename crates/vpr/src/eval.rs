@@ -40,7 +40,7 @@ pub struct EvalArgs {
     /// Query folder (with --db).
     #[arg(long, requires = "db")]
     queries: Option<PathBuf>,
-    /// Layout: manifest, daejeon520, vprbench, gt-csv, position-csv, patchnetvlad, at-names,
+    /// Layout: manifest, daejeon520, vprbench, gt-csv, position-csv, patchnetvlad, at-names, msls,
     /// sequence[:TOLERANCE] (with --db/--queries: sequence[:TOLERANCE] or at-names).
     #[arg(long)]
     format: Option<String>,
@@ -169,8 +169,9 @@ fn parse_format(s: &str) -> Result<Format> {
         "position-csv" => Format::PositionCsv,
         "patchnetvlad" => Format::PatchNetVlad(Default::default()),
         "at-names" => Format::AtFilenames,
+        "msls" => Format::Msls,
         "sequence" => Format::Sequence { tolerance: tol()? },
-        other => bail!("unknown --format {other:?} (manifest, daejeon520, vprbench, gt-csv, position-csv, patchnetvlad, at-names, sequence[:TOL])"),
+        other => bail!("unknown --format {other:?} (manifest, daejeon520, vprbench, gt-csv, position-csv, patchnetvlad, at-names, msls, sequence[:TOL])"),
     })
 }
 

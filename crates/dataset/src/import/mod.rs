@@ -5,6 +5,7 @@
 pub mod at_names;
 pub mod correspondence;
 pub mod daejeon;
+pub mod msls;
 pub mod patchnetvlad;
 pub mod position_csv;
 pub mod sequence;
@@ -37,6 +38,9 @@ pub enum Format {
     /// `database/` and `queries/` folders whose file names follow the
     /// `@UTM_east@UTM_north@zone@band@lat@lon@...` convention.
     AtFilenames,
+    /// Mapillary Street-level Sequences: a city's `database/raw.csv` and `query/raw.csv` (key,
+    /// lon, lat, ca, captured_at, pano) with `images/<key>.jpg`, or a folder of such cities.
+    Msls,
     /// `ref/` and `query/` folders of one traverse each; positions are frame numbers and a query
     /// matches references within `tolerance` frames.
     Sequence { tolerance: u32 },
@@ -72,6 +76,9 @@ pub fn detect(path: &Path) -> Result<Format> {
     if has("database.csv") {
         // With queries.csv / query.csv: database and queries; alone: a leave-one-out set.
         return Ok(Format::PositionCsv);
+    }
+    if msls::detect(path) {
+        return Ok(Format::Msls);
     }
     if has("ref") && has("query") {
         return Ok(Format::Sequence { tolerance: 0 });
@@ -124,6 +131,7 @@ pub fn import(path: &Path, format: Option<Format>) -> Result<Dataset> {
             patchnetvlad::import(&npz, &opts)?
         }
         Format::AtFilenames => at_names::import(path)?,
+        Format::Msls => msls::import(path)?,
         Format::Sequence { tolerance } => sequence::import(path, "ref", "query", tolerance)?,
     };
     ds.validate()?;
