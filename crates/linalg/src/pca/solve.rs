@@ -249,11 +249,11 @@ pub fn fit_gram_blocks(
     gram_core(n, d, k, &mut block, seed, true)
 }
 
-/// Columns per block of the Gram route: about 128 MiB of f32, 256..4096.
+/// Columns per block of the Gram route: at most about 128 MiB of f32 (256..8192
+/// columns), the columns split evenly over the blocks.
 fn block_width(n: usize, d: usize) -> usize {
-    // At most ~128 MB of f32 per block, split evenly: each block costs a pass over the
-    // f64 Gram (8 n^2 bytes read and written), so fewer, equal blocks are faster than
-    // full ones and a sliver.
+    // Equal blocks rather than full ones and a sliver: each block is one pass over the
+    // Gram, and a thin last block is a slow GEMM.
     let most = (((128usize << 20) / 4) / n.max(1)).clamp(256, 8192).min(d.max(1));
     d.max(1).div_ceil(d.max(1).div_ceil(most))
 }
@@ -454,12 +454,11 @@ fn fix_sign(v: &mut [f32]) {
     }
 }
 
-/// Top-`k` eigenpairs of the symmetric PSD `m x m` f64 matrix (consumed):
-/// values decreasing, vectors row-major `m x k`.
 /// A Gram or covariance matrix summed block by block, in the precision its
 /// eigensolver works in: f64 for the dense solver (small matrices, where the
 /// exact decomposition is the point), f32 for the iterative one (whose
-/// products are f32 GEMM anyway).
+/// products are f32 GEMM anyway). [`SymAcc::topk`] consumes it: values
+/// decreasing, vectors row-major `m x k`.
 enum SymAcc {
     Dense { g: Vec<f64>, m: usize, k: usize, scratch: Vec<f32> },
     Iterative { g: Vec<f32>, m: usize, k: usize },
