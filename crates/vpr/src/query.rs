@@ -26,6 +26,10 @@ pub struct QueryArgs {
     /// Write matches as CSV here (query, rank, id, path, score, lat, lon, distance_m).
     #[arg(long)]
     csv: Option<PathBuf>,
+    /// Write the retrieval as a pairs file here: one `query-path database-path` line per match,
+    /// best first (the format of hloc's `pairs_from_retrieval`, for matching and mapping tools).
+    #[arg(long)]
+    pairs: Option<PathBuf>,
 }
 
 #[derive(serde::Serialize)]
@@ -74,6 +78,7 @@ pub fn run(home: &Path, a: QueryArgs) -> Result<()> {
 
     let mut out = Vec::new();
     let mut csv = String::from("query,rank,id,path,score,lat,lon,distance_m\n");
+    let mut pairs = String::new();
     let mut failed = 0;
     for (p, r) in paths.iter().zip(&results) {
         let q = p.display().to_string();
@@ -89,6 +94,9 @@ pub fn run(home: &Path, a: QueryArgs) -> Result<()> {
                     };
                     let opt = |v: Option<f64>| v.map(|x| format!("{x:.7}")).unwrap_or_default();
                     csv.push_str(&format!("{},{},{},{},{:.6},{},{},{dist}\n", field(&q), m.rank, field(&p.id), field(&p.path), m.score, opt(p.lat), opt(p.lon)));
+                    if a.pairs.is_some() {
+                        pairs.push_str(&format!("{} {}\n", pair_name(&q)?, pair_name(&p.path)?));
+                    }
                 }
                 out.push(QueryResult { query: q, error: None, located: Some(l), exif_gps: truth });
             }
@@ -105,10 +113,22 @@ pub fn run(home: &Path, a: QueryArgs) -> Result<()> {
     if let Some(c) = &a.csv {
         vpr_data::write_atomic(c, csv.as_bytes())?;
     }
+    if let Some(f) = &a.pairs {
+        vpr_data::write_atomic(f, pairs.as_bytes())?;
+    }
     if failed == paths.len() {
         bail!("no query image could be located");
     }
     Ok(())
+}
+
+/// A path as one field of a pairs file, which separates its two names by a space: a path
+/// with white space in it cannot be written there, so it is an error rather than a broken line.
+fn pair_name(path: &str) -> Result<&str> {
+    if path.is_empty() || path.chars().any(char::is_whitespace) {
+        bail!("--pairs: {path:?} contains white space, which the pairs format (two names per line, split at spaces) cannot hold; use --csv");
+    }
+    Ok(path)
 }
 
 fn print_one(q: &str, l: &Located, truth: Option<ExifTruth>) {

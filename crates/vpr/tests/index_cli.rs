@@ -42,7 +42,8 @@ fn build_query_and_info_on_gardens_point() {
     // query path (decode, resize, CNN, selection, pooling, search) is the one the build used.
     let json = d.path().join("q.json");
     let csv = d.path().join("q.csv");
-    let o = vpr(&["query", "--index", s(&index), s(&shared("gardens-point-mini/ref")), "--top", "3", "--json", s(&json), "--csv", s(&csv)]);
+    let pairs = d.path().join("pairs.txt");
+    let o = vpr(&["query", "--index", s(&index), s(&shared("gardens-point-mini/ref")), "--top", "3", "--json", s(&json), "--csv", s(&csv), "--pairs", s(&pairs)]);
     assert!(o.status.success(), "{}", text(&o));
     let res: Vec<serde_json::Value> = serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
     assert_eq!(res.len(), 10);
@@ -56,6 +57,17 @@ fn build_query_and_info_on_gardens_point() {
         assert!(r["estimate"].is_null(), "frames only: no lat/lon estimate");
     }
     assert_eq!(std::fs::read_to_string(&csv).unwrap().lines().count(), 1 + 30);
+    // The pairs file: three `query database` lines per query, best first, so each query's
+    // first pair is the database copy of itself.
+    let pairs = std::fs::read_to_string(&pairs).unwrap();
+    let lines: Vec<Vec<&str>> = pairs.lines().map(|l| l.split(' ').collect()).collect();
+    assert_eq!(lines.len(), 30, "{pairs}");
+    for chunk in lines.chunks(3) {
+        assert!(chunk.iter().all(|l| l.len() == 2 && l[0] == chunk[0][0]), "{pairs}");
+        let q = Path::new(chunk[0][0]).file_name().unwrap();
+        assert_eq!(Path::new(chunk[0][1]).file_name().unwrap(), q, "{pairs}");
+        assert_ne!(chunk[1][1], chunk[0][1], "{pairs}");
+    }
 
     // A query image that cannot be decoded is an error naming it; the others still answer.
     let bad = d.path().join("broken.jpg");
