@@ -40,7 +40,8 @@ pub struct EvalArgs {
     /// Query folder (with --db).
     #[arg(long, requires = "db")]
     queries: Option<PathBuf>,
-    /// Layout: manifest, daejeon520, vprbench, gt-csv, position-csv, patchnetvlad, at-names, msls,
+    /// Layout: manifest, daejeon520, vprbench, gt-csv, position-csv, patchnetvlad[:ZONE], netvlad-mat[:ZONE]
+    /// (a `.mat` file; ZONE e.g. 17N where the file's name does not tell it), at-names, msls,
     /// sequence[:TOLERANCE] (with --db/--queries: sequence[:TOLERANCE] or at-names).
     #[arg(long)]
     format: Option<String>,
@@ -167,12 +168,25 @@ fn parse_format(s: &str) -> Result<Format> {
         "vprbench" => Format::VprBench,
         "gt-csv" | "correspondence" => Format::CorrespondenceCsv,
         "position-csv" => Format::PositionCsv,
-        "patchnetvlad" => Format::PatchNetVlad(Default::default()),
+        "patchnetvlad" => Format::PatchNetVlad(vpr_dataset::PatchNetVladOptions { zone: arg.map(|z| parse_zone(s, z)).transpose()? }),
         "at-names" => Format::AtFilenames,
         "msls" => Format::Msls,
+        "netvlad-mat" => Format::NetVladMat(vpr_dataset::NetVladMatOptions { zone: arg.map(|z| parse_zone(s, z)).transpose()? }),
         "sequence" => Format::Sequence { tolerance: tol()? },
-        other => bail!("unknown --format {other:?} (manifest, daejeon520, vprbench, gt-csv, position-csv, patchnetvlad, at-names, msls, sequence[:TOL])"),
+        other => bail!("unknown --format {other:?} (manifest, daejeon520, vprbench, gt-csv, position-csv, patchnetvlad[:ZONE], netvlad-mat[:ZONE], at-names, msls, sequence[:TOL])"),
     })
+}
+
+/// A UTM zone written `17N` / `54n` / `33S`, for the layouts whose files do not record it.
+fn parse_zone(format: &str, z: &str) -> Result<vpr_geo::UtmZone> {
+    let digits: String = z.chars().take_while(|c| c.is_ascii_digit()).collect();
+    let north = match z[digits.len()..].to_ascii_uppercase().as_str() {
+        "N" => true,
+        "S" => false,
+        _ => bail!("--format {format}: UTM zone {z:?} should be a number and N or S (e.g. 17N)"),
+    };
+    let number: u8 = digits.parse().with_context(|| format!("--format {format}: UTM zone {z:?} should start with a number"))?;
+    vpr_geo::UtmZone::new(number, north).map_err(|e| anyhow::anyhow!("--format {format}: {e}"))
 }
 
 /// The dataset, the folder its paths are relative to, and the layout name.
@@ -848,5 +862,18 @@ mod tests {
         assert_eq!(super::split_pipelines("spvp(1,2,4;k=256), gem,vlad(k=16)"), vec!["spvp(1,2,4;k=256)", "gem", "vlad(k=16)"]);
         assert_eq!(super::label_of("effnet-lite0/s16/top1000/pca40 | vlad(k=16) | none"), "s16/top1000/pca40 | vlad(k=16) | none");
         assert_eq!(super::label_of(" spvp-paper "), "spvp-paper");
+    }
+
+    #[test]
+    fn formats_take_a_utm_zone() {
+        use vpr_dataset::Format;
+        let z = |n, north| Some(vpr_geo::UtmZone { number: n, north });
+        assert_eq!(super::parse_format("netvlad-mat:17N").unwrap(), Format::NetVladMat(vpr_dataset::NetVladMatOptions { zone: z(17, true) }));
+        assert_eq!(super::parse_format("patchnetvlad:33s").unwrap(), Format::PatchNetVlad(vpr_dataset::PatchNetVladOptions { zone: z(33, false) }));
+        assert_eq!(super::parse_format("netvlad-mat").unwrap(), Format::NetVladMat(Default::default()));
+        for bad in ["netvlad-mat:17", "netvlad-mat:61N", "netvlad-mat:N"] {
+            let e = super::parse_format(bad).unwrap_err().to_string();
+            assert!(e.contains(bad), "{bad}: {e}");
+        }
     }
 }

@@ -6,6 +6,7 @@ pub mod at_names;
 pub mod correspondence;
 pub mod daejeon;
 pub mod msls;
+pub mod netvlad_mat;
 pub mod patchnetvlad;
 pub mod position_csv;
 pub mod sequence;
@@ -16,6 +17,7 @@ use std::path::Path;
 use crate::dataset::Dataset;
 use crate::error::{DatasetError, Result};
 
+pub use netvlad_mat::NetVladMatOptions;
 pub use patchnetvlad::PatchNetVladOptions;
 
 /// The layouts [`import`] understands.
@@ -33,6 +35,9 @@ pub enum Format {
     /// lat/lon or UTM columns (optional heading, panorama, same_as, time); `database.csv` alone is
     /// a single-capture set evaluated leave-one-out.
     PositionCsv,
+    /// NetVLAD: a `.mat` file with the struct `dbStruct` (dbImageFns, utmDb, qImageFns, utmQ,
+    /// posDistThr), as Pittsburgh 250k/30k and Tokyo 24/7 ship their ground truth.
+    NetVladMat(NetVladMatOptions),
     /// Patch-NetVLAD: `<name>.npz` (utmDb, utmQ, posDistThr) with `<prefix>_imageNames_*.txt`.
     PatchNetVlad(PatchNetVladOptions),
     /// `database/` and `queries/` folders whose file names follow the
@@ -54,6 +59,7 @@ pub fn detect(path: &Path) -> Result<Format> {
             "json" => Ok(Format::Manifest),
             "npz" => Ok(Format::PatchNetVlad(PatchNetVladOptions::default())),
             "npy" => Ok(Format::VprBench),
+            "mat" => Ok(Format::NetVladMat(NetVladMatOptions::default())),
             _ => Err(DatasetError::format(path, "cannot tell the dataset format of this file")),
         };
     }
@@ -132,6 +138,7 @@ pub fn import(path: &Path, format: Option<Format>) -> Result<Dataset> {
         }
         Format::AtFilenames => at_names::import(path)?,
         Format::Msls => msls::import(path)?,
+        Format::NetVladMat(opts) => netvlad_mat::import(path, &opts)?,
         Format::Sequence { tolerance } => sequence::import(path, "ref", "query", tolerance)?,
     };
     ds.validate()?;

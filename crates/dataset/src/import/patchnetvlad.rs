@@ -22,7 +22,7 @@ pub struct PatchNetVladOptions {
 }
 
 /// Zone of a known Patch-NetVLAD dataset from its file-name prefix.
-fn known_zone(stem: &str) -> Option<UtmZone> {
+pub(crate) fn known_zone(stem: &str) -> Option<UtmZone> {
     let s = stem.to_ascii_lowercase();
     if s.starts_with("pitts") {
         Some(UtmZone { number: 17, north: true })
@@ -120,7 +120,7 @@ pub fn import(npz: &Path, opts: &PatchNetVladOptions) -> Result<Dataset> {
             Coords::Frames(f) => f.into_iter().map(Position::Frame).collect(),
             Coords::Utm(u) => {
                 let z = zone.ok_or_else(|| {
-                    DatasetError::format(npz, "UTM zone unknown for this dataset; set PatchNetVladOptions::zone")
+                    DatasetError::format(npz, "UTM zone unknown for this dataset; give it (`--format patchnetvlad:17N`, PatchNetVladOptions::zone)")
                 })?;
                 u.into_iter()
                     .map(|[e, n]| Position::Utm { east: e, north: n, zone: z.number, north_hemisphere: z.north })
