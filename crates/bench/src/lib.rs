@@ -37,10 +37,13 @@ pub enum BenchCmd {
 
 #[derive(Args)]
 pub struct KmeansArgs {
+    /// Points clustered (synthetic, seeded).
     #[arg(long, default_value_t = 1_000_000)]
     points: usize,
+    /// Dimension of the points.
     #[arg(long, default_value_t = 40)]
     dim: usize,
+    /// Clusters (codebook words).
     #[arg(long, default_value_t = 256)]
     k: usize,
     /// Lloyd iterations, both sides.

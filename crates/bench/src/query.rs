@@ -20,6 +20,7 @@ pub struct BenchSearchArgs {
     /// Daejeon520 panoramas (8 per panorama).
     #[arg(long, default_value = "259040:256,259040:1024", value_delimiter = ',')]
     sizes: Vec<String>,
+    /// Queries searched, the same for both engines.
     #[arg(long, default_value_t = 1000)]
     queries: usize,
     /// Inverted lists of the IVF indexes.
@@ -34,6 +35,7 @@ pub struct BenchSearchArgs {
     /// Threads for both engines.
     #[arg(long, default_value_t = 2)]
     threads: usize,
+    /// Seed of the generated vectors and queries.
     #[arg(long, default_value_t = 42)]
     seed: u64,
     /// Daejeon520 database.csv (default: ../shared/data/ground-truth-only/daejeon520/database.csv).
@@ -93,6 +95,7 @@ pub struct BenchQueryArgs {
     /// Search structures timed, separated by ';' (e.g. "Flat;IVF1024,PQ32+R").
     #[arg(long, default_value = "Flat;IVF1024,PQ32+R")]
     factories: String,
+    /// IVF lists probed.
     #[arg(long, default_value_t = 16)]
     nprobe: usize,
     /// Timed repetitions (the median and 90th percentile are reported).
@@ -101,6 +104,7 @@ pub struct BenchQueryArgs {
     /// ONNX Runtime threads (default: one per core).
     #[arg(long)]
     threads: Option<usize>,
+    /// Daejeon520 database.csv whose positions the synthetic database takes (default: ../shared/data/ground-truth-only/daejeon520/database.csv).
     #[arg(long)]
     daejeon: Option<PathBuf>,
 }

@@ -53,6 +53,7 @@ pub struct ScaleArgs {
     /// Write the table (markdown), the JSON rows and the plot here.
     #[arg(long, default_value = "bench-scale")]
     out: PathBuf,
+    /// Seed of the synthetic feature maps and of training.
     #[arg(long, default_value_t = 0)]
     seed: u64,
     /// Internal: run one (pipeline, size, stage) in this process and print a JSON line.

@@ -65,8 +65,9 @@ const MI_UTF8: u32 = 16;
 const MI_UTF16: u32 = 17;
 const MI_UTF32: u32 = 18;
 
-/// Most bytes one compressed variable may inflate to (a ground-truth file is megabytes).
-const MAX_INFLATED: u64 = 4 << 30;
+/// Most bytes one compressed variable may inflate to (ground-truth files are megabytes; this
+/// bounds what a crafted file can make the reader allocate).
+const MAX_INFLATED: u64 = 1 << 30;
 /// Deepest nesting of cells and structs read.
 const MAX_DEPTH: usize = 32;
 

@@ -70,8 +70,10 @@ pub struct EvalArgs {
     /// Seed of every random choice (sampling, k-means++, PCA).
     #[arg(long, default_value_t = 0)]
     seed: u64,
+    /// Threads of the network (ONNX Runtime) and of pooling and search (default: one per core).
     #[arg(long)]
     threads: Option<usize>,
+    /// Images decoded at once (in parallel, while the network runs the previous batch).
     #[arg(long, default_value_t = 8)]
     batch: usize,
     /// Longer image side before the network.
@@ -125,6 +127,7 @@ pub struct EvalArgs {
     /// first stage, e.g. `rerank(xfeat;k=100)` (options: n= features, min= inliers, px=, f, fused=).
     #[arg(long)]
     rerank: Option<String>,
+    /// Lloyd iterations of each codebook's k-means.
     #[arg(long, default_value_t = 25)]
     kmeans_iters: usize,
     /// Queries shown in each qualitative grid.

@@ -49,8 +49,10 @@ pub struct TrainArgs {
     /// Longer image side before the network.
     #[arg(long, default_value_t = 640)]
     max_side: u32,
+    /// Images decoded at once (in parallel, while the network runs the previous batch).
     #[arg(long, default_value_t = 8)]
     batch: usize,
+    /// Threads of the network (ONNX Runtime; default: one per core).
     #[arg(long)]
     threads: Option<usize>,
 }
@@ -69,8 +71,10 @@ pub struct DescribeArgs {
     /// Refuse unless the model was trained on this backbone.
     #[arg(long)]
     backbone: Option<String>,
+    /// Images decoded at once (in parallel, while the network runs the previous batch).
     #[arg(long, default_value_t = 8)]
     batch: usize,
+    /// Threads of the network (ONNX Runtime; default: one per core).
     #[arg(long)]
     threads: Option<usize>,
 }
