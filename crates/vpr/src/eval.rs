@@ -85,8 +85,9 @@ pub struct EvalArgs {
     /// Keep every K-th database image and query (by index), for a documented subset.
     #[arg(long, default_value_t = 1)]
     stride: usize,
-    /// Results kept per query (recall and precision curves go to this N).
-    #[arg(long, default_value_t = 50)]
+    /// Results kept per query (recall and precision curves go to this N); `--top` as in
+    /// `vpr query` and `vpr serve` (`--top-n` still works).
+    #[arg(long = "top", visible_alias = "top-n", default_value_t = 50)]
     top_n: usize,
     /// Search structure used to rank (vpr-index factory string). `Flat` is exact; e.g. `PQ16` or
     /// `IVF16,PQ32+R` measure the recall lost to compression on the same descriptors.
