@@ -5,6 +5,17 @@
 use proptest::prelude::*;
 use vpr_geo::{estimate_position, from_utm, haversine, to_utm, to_utm_in_zone, zone_of, Candidate, EstimateConfig, UtmZone};
 
+/// `cases` cases from a fixed seed, so a run in CI is the same run everywhere (`PROPTEST_RNG_SEED=N`
+/// draws another sample); no failure files are written into the source tree.
+fn config(cases: u32) -> ProptestConfig {
+    let mut c = ProptestConfig { cases, failure_persistence: None, ..ProptestConfig::default() };
+    if std::env::var_os("PROPTEST_RNG_SEED").is_none() {
+        c.rng_seed = proptest::test_runner::RngSeed::Fixed(0x5eed_2026);
+    }
+    c
+}
+
+
 /// Latitudes UTM covers (80 S to 84 N).
 fn lat() -> impl Strategy<Value = f64> {
     -79.9f64..83.9
@@ -15,7 +26,7 @@ fn lon() -> impl Strategy<Value = f64> {
 }
 
 proptest! {
-    #![proptest_config(ProptestConfig { cases: 2000, failure_persistence: None, ..ProptestConfig::default() })]
+    #![proptest_config(config(2000))]
 
     /// WGS84 -> UTM -> WGS84 returns the point to a micrometre (1e-11 degrees).
     #[test]
@@ -64,20 +75,24 @@ proptest! {
     }
 }
 
-/// Matches scattered within a few hundred metres of a point, scores distinct.
+/// Matches scattered within a few hundred metres of a point, scores distinct (the estimate
+/// breaks score ties by input order, so only distinct scores make it order-free): each score
+/// is the previous one plus a random gap.
 fn matches() -> impl Strategy<Value = Vec<Candidate>> {
     // Longitudes away from the antimeridian, so that a shift of 10 degrees stays a valid one.
-    (-60.0f64..60.0, -165.0f64..165.0, prop::collection::vec((-0.003f64..0.003, -0.003f64..0.003, 0.0f32..1.0), 1..30)).prop_map(|(la, lo, v)| {
+    (-60.0f64..60.0, -165.0f64..165.0, prop::collection::vec((-0.003f64..0.003, -0.003f64..0.003, 0.001f32..0.1), 1..30)).prop_map(|(la, lo, v)| {
+        let mut score = 0.0f32;
         v.into_iter()
-            .enumerate()
-            // Distinct scores: the estimate breaks ties by input order, so only then is it order-free.
-            .map(|(i, (dla, dlo, s))| Candidate { lat: la + dla, lon: lo + dlo, score: s + i as f32 * 1e-3, heading_deg: None })
+            .map(|(dla, dlo, gap)| {
+                score += gap;
+                Candidate { lat: la + dla, lon: lo + dlo, score, heading_deg: None }
+            })
             .collect()
     })
 }
 
 proptest! {
-    #![proptest_config(ProptestConfig { cases: 1000, failure_persistence: None, ..ProptestConfig::default() })]
+    #![proptest_config(config(1000))]
 
     /// The estimate does not depend on the order the matches come in.
     #[test]

@@ -8,6 +8,17 @@ use vpr_index::pq::{adc, ProductQuantizer, KSUB};
 use vpr_index::topk::{better_first, TopK};
 use vpr_index::{Hit, Metric};
 
+/// `cases` cases from a fixed seed, so a run in CI is the same run everywhere (`PROPTEST_RNG_SEED=N`
+/// draws another sample); no failure files are written into the source tree.
+fn config(cases: u32) -> ProptestConfig {
+    let mut c = ProptestConfig { cases, failure_persistence: None, ..ProptestConfig::default() };
+    if std::env::var_os("PROPTEST_RNG_SEED").is_none() {
+        c.rng_seed = proptest::test_runner::RngSeed::Fixed(0x5eed_2026);
+    }
+    c
+}
+
+
 /// Scores from a few distinct values, so that ties (broken by id) are common.
 fn scores() -> impl Strategy<Value = Vec<f32>> {
     prop::collection::vec((0u8..12).prop_map(|v| f32::from(v) * 0.25 - 1.0), 0..400)
@@ -21,7 +32,7 @@ fn reference(scores: &[f32], k: usize) -> Vec<Hit> {
 }
 
 proptest! {
-    #![proptest_config(ProptestConfig { cases: 2000, failure_persistence: None, ..ProptestConfig::default() })]
+    #![proptest_config(config(2000))]
 
     /// Scores pushed in chunks (as the blocked search does) into several collectors that are
     /// then merged (as threads are): the same hits, in the same order, as sorting everything.
@@ -73,7 +84,7 @@ fn quantizer(m: usize, dsub: usize, seed: u64) -> ProductQuantizer {
 }
 
 proptest! {
-    #![proptest_config(ProptestConfig { cases: 300, failure_persistence: None, ..ProptestConfig::default() })]
+    #![proptest_config(config(300))]
 
     /// For every subspace, the code's centroid is at least as close to the vector as any other
     /// of the 256, and the ADC score of the code is the decoded vector's inner product with the query.

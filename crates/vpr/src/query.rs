@@ -79,6 +79,8 @@ pub fn run(home: &Path, a: QueryArgs) -> Result<()> {
     let mut out = Vec::new();
     let mut csv = String::from("query,rank,id,path,score,lat,lon,distance_m\n");
     let mut pairs = String::new();
+    // A path the pairs format cannot hold fails the command only after the other outputs are written.
+    let mut pairs_error = None;
     let mut failed = 0;
     for (p, r) in paths.iter().zip(&results) {
         let q = p.display().to_string();
@@ -95,7 +97,12 @@ pub fn run(home: &Path, a: QueryArgs) -> Result<()> {
                     let opt = |v: Option<f64>| v.map(|x| format!("{x:.7}")).unwrap_or_default();
                     csv.push_str(&format!("{},{},{},{},{:.6},{},{},{dist}\n", field(&q), m.rank, field(&p.id), field(&p.path), m.score, opt(p.lat), opt(p.lon)));
                     if a.pairs.is_some() {
-                        pairs.push_str(&format!("{} {}\n", pair_name(&q)?, pair_name(&p.path)?));
+                        match (pair_name(&q), pair_name(&p.path)) {
+                            (Ok(a), Ok(b)) => pairs.push_str(&format!("{a} {b}\n")),
+                            (Err(e), _) | (_, Err(e)) => {
+                                pairs_error.get_or_insert(e);
+                            }
+                        }
                     }
                 }
                 out.push(QueryResult { query: q, error: None, located: Some(l), exif_gps: truth });
@@ -114,6 +121,9 @@ pub fn run(home: &Path, a: QueryArgs) -> Result<()> {
         vpr_data::write_atomic(c, csv.as_bytes())?;
     }
     if let Some(f) = &a.pairs {
+        if let Some(e) = pairs_error {
+            return Err(e);
+        }
         vpr_data::write_atomic(f, pairs.as_bytes())?;
     }
     if failed == paths.len() {
@@ -126,7 +136,7 @@ pub fn run(home: &Path, a: QueryArgs) -> Result<()> {
 /// with white space in it cannot be written there, so it is an error rather than a broken line.
 fn pair_name(path: &str) -> Result<&str> {
     if path.is_empty() || path.chars().any(char::is_whitespace) {
-        bail!("--pairs: {path:?} contains white space, which the pairs format (two names per line, split at spaces) cannot hold; use --csv");
+        bail!("--pairs: {path:?} is empty or contains white space, which the pairs format (two names per line, split at spaces) cannot hold (--json and --csv, where asked for, were written)");
     }
     Ok(path)
 }

@@ -69,6 +69,15 @@ fn build_query_and_info_on_gardens_point() {
         assert_ne!(chunk[1][1], chunk[0][1], "{pairs}");
     }
 
+    // A path the pairs format cannot hold (white space) is an error naming it, after the CSV
+    // is written, and no pairs file is left half-written.
+    let spaced = d.path().join("my photo.jpg");
+    std::fs::copy(shared("gardens-point-mini/query/0.jpg"), &spaced).unwrap();
+    let (csv2, pairs2) = (d.path().join("q2.csv"), d.path().join("pairs2.txt"));
+    let o = vpr(&["query", "--index", s(&index), s(&spaced), "--csv", s(&csv2), "--pairs", s(&pairs2)]);
+    assert!(!o.status.success() && text(&o).contains("my photo.jpg") && text(&o).contains("white space"), "{}", text(&o));
+    assert!(csv2.is_file() && !pairs2.exists(), "{}", text(&o));
+
     // A query image that cannot be decoded is an error naming it; the others still answer.
     let bad = d.path().join("broken.jpg");
     std::fs::write(&bad, b"\xff\xd8\xff garbage").unwrap();
