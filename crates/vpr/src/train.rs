@@ -15,9 +15,12 @@ use vpr_pool::pipeline::PipelineSpec;
 
 #[derive(Args)]
 pub struct TrainArgs {
-    /// Training images: a folder (searched recursively) or a text file listing one path per line.
-    #[arg(long)]
-    images: PathBuf,
+    /// Training images: folders (searched recursively), image files, or text files listing one
+    /// path per line; positional, as `vpr describe` and `vpr query` take them.
+    images: Vec<PathBuf>,
+    /// The same as the positional list (kept for scripts written before it).
+    #[arg(long = "images", value_name = "DIR|LIST")]
+    images_flag: Option<PathBuf>,
     /// The pipeline, e.g. `effnet-lite0/s16/top1000/pca64 | spvp(1,2,lw=equal;k=256) | pca-w(2048;p=0.5)`, or a
     /// preset name (spvp, spvp-paper, vlad, netvlad-soft, mop, bow, gem, spoc, mac, rmac).
     #[arg(long, default_value = "spvp")]
@@ -139,9 +142,16 @@ impl FeatureSource for Cached<'_> {
 pub fn train(home: &Path, a: TrainArgs) -> Result<()> {
     let spec: PipelineSpec = a.pipeline.parse()?;
     let kind = spec.backbone;
-    let listed = list_images(&a.images)?;
+    let sources: Vec<&PathBuf> = a.images.iter().chain(&a.images_flag).collect();
+    if sources.is_empty() {
+        bail!("no training images: give folders, image files or list files (vpr train DIR --pipeline ... --out MODEL)");
+    }
+    let mut listed = Vec::new();
+    for src in &sources {
+        listed.extend(list_images(src).with_context(|| src.display().to_string())?);
+    }
     if listed.is_empty() {
-        bail!("{}: no images", a.images.display());
+        bail!("{}: no images", sources.iter().map(|p| p.display().to_string()).collect::<Vec<_>>().join(", "));
     }
     // Only the sampled images are described: a city's database need not go through the network
     // to train its pipeline.

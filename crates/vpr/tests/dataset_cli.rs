@@ -22,7 +22,10 @@ fn lund_photos_imported_from_exif_are_indexed_and_locate_a_held_out_photo() {
     assert!(o.status.success(), "{}", text(&o));
     assert!(text(&o).contains("28 photos placed by EXIF GPS"), "{}", text(&o));
     let model = t.path().join("lund.vprm");
-    let o = run(&["train", "--images", s(&db), "--pipeline", "vlad", "--out", s(&model)]);
+    // Training images are positional, as describe and query take them; without any it says so.
+    let o = run(&["train", "--pipeline", "vlad", "--out", s(&model)]);
+    assert!(!o.status.success() && text(&o).contains("no training images"), "{}", text(&o));
+    let o = run(&["train", s(&db), "--pipeline", "vlad", "--out", s(&model)]);
     assert!(o.status.success(), "{}", text(&o));
     let idx = t.path().join("lund.idx");
     let o = run(&["index", "build", "--model", s(&model), "--dataset", s(&db), "--out", s(&idx)]);
