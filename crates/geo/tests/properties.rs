@@ -96,19 +96,9 @@ proptest! {
 
     /// The estimate does not depend on the order the matches come in.
     #[test]
-    fn estimate_ignores_match_order(c in matches(), seed in any::<u64>()) {
+    fn estimate_ignores_match_order((c, shuffled) in matches().prop_flat_map(|c| (Just(c.clone()), Just(c).prop_shuffle()))) {
         let cfg = EstimateConfig::default();
         let a = estimate_position(&c, &cfg).unwrap();
-        let mut order: Vec<usize> = (0..c.len()).collect();
-        // A seeded shuffle (Fisher-Yates with a xorshift stream).
-        let mut x = seed | 1;
-        for i in (1..order.len()).rev() {
-            x ^= x << 13;
-            x ^= x >> 7;
-            x ^= x << 17;
-            order.swap(i, (x % (i as u64 + 1)) as usize);
-        }
-        let shuffled: Vec<Candidate> = order.iter().map(|&i| c[i].clone()).collect();
         let b = estimate_position(&shuffled, &cfg).unwrap();
         prop_assert!((a.lat - b.lat).abs() < 1e-12 && (a.lon - b.lon).abs() < 1e-12, "{a:?} vs {b:?}");
         prop_assert!((a.radius_m - b.radius_m).abs() < 1e-6 && (a.confidence - b.confidence).abs() < 1e-12);

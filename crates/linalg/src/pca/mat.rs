@@ -220,27 +220,23 @@ const SYM_BLOCK: usize = 640;
 
 /// `dst = a^T b` (row-major `c x c`) for `m x c` views whose product is known to be
 /// symmetric (`b = a`, or `b = S a` with `S` symmetric): computes the tiles on and
-/// above the diagonal and mirrors them, about 0.6x the work of the full product.
+/// below the diagonal and mirrors them ([`symmetrize_lower`]), about 0.6x the work of
+/// the full product.
 pub fn symmetric_at_b(dst: &mut [f32], a: MatRef<'_, f32>, b: MatRef<'_, f32>) {
     let c = a.cols;
     assert_eq!((b.rows, b.cols), (a.rows, c));
     assert!(dst.len() >= c * c);
     let nb = c.div_ceil(SYM_BLOCK).max(1);
     let bw = c.div_ceil(nb).max(1);
-    for bi in 0..nb {
-        let (i0, i1) = ((bi * bw).min(c), ((bi + 1) * bw).min(c));
-        if i0 == i1 {
+    for bj in 0..nb {
+        let (j0, j1) = ((bj * bw).min(c), ((bj + 1) * bw).min(c));
+        if j0 == j1 {
             continue;
         }
-        // Rows i0..i1, columns i0..c: one product per block row.
-        matmul(MatMut::strided(&mut dst[i0 * c + i0..], i1 - i0, c - i0, c, 1), false, a.cols_range(i0, i1).t(), b.cols_range(i0, c), 1.0);
+        // Rows j0..c, columns j0..j1: one product per block column.
+        matmul(MatMut::strided(&mut dst[j0 * c + j0..], c - j0, j1 - j0, c, 1), false, a.cols_range(j0, c).t(), b.cols_range(j0, j1), 1.0);
     }
-    // Mirror the strict upper triangle onto the lower.
-    for i in 0..c {
-        for j in 0..i {
-            dst[i * c + j] = dst[j * c + i];
-        }
-    }
+    symmetrize_lower(dst, c);
 }
 
 /// Copies the lower triangle of the row-major `m x m` matrix onto the upper.

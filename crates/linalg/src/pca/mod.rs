@@ -7,7 +7,8 @@
 //!
 //! * covariance (`d x d`) when `d` is below `n`; Gram (`n x n`, mapped back
 //!   with `u = Xc^T v / sqrt(lambda)`) when `n` is below `d`. Either matrix is
-//!   accumulated block by block in f32 GEMM into one f64 buffer, never from a
+//!   accumulated block by block in f32 GEMM into one buffer (f64 for the
+//!   dense solver, f32 for the iterative one, which works in f32), never from a
 //!   centred copy of X; its top-k eigenpairs come from a dense solver (side
 //!   <= 1536) or a Chebyshev-filtered subspace iteration whose work is f32
 //!   GEMM ([`eig`]), which stops when the captured variance has converged to
