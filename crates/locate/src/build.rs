@@ -14,6 +14,7 @@ use std::path::{Path, PathBuf};
 use vpr_backbone::{pipeline::extract_images, Backbone, Head, SessionOptions};
 use vpr_core::{LocalFeatures, Place};
 use vpr_index::{IndexSpec, IndexWriter, LocalFeaturesMeta, Metric, StoredFeatures};
+use vpr_pool::model::Model;
 use vpr_verify::RerankSpec;
 
 #[derive(Clone, Debug)]
@@ -72,20 +73,13 @@ pub fn needs_training(factory: &str) -> Result<bool> {
     Ok(spec.ivf.is_some() || spec.opq.is_some() || spec.pq_m().is_some())
 }
 
-/// Adds `images` to the index in `dir`, creating it with `model` if it does not exist yet. With
-/// an existing index, `model` may be omitted; if given it must be byte-identical to the index's.
-pub fn add_images(
-    home: &Path,
-    dir: &Path,
-    model: Option<&Path>,
-    images: &[Place],
-    opts: &BuildOptions,
-    mut progress: impl FnMut(BuildProgress),
-) -> Result<BuildReport> {
+/// Opens the index in `dir`, or creates it with `model`; returns its writer, its model and the
+/// local features it keeps.
+fn open_writer(dir: &Path, model: Option<&Path>, opts: &BuildOptions) -> Result<(IndexWriter, Model, Option<RerankSpec>)> {
     let meta_path = dir.join(vpr_index::store::META_FILE);
     // The model file is read, parsed and hashed once: the given file when there is one (it must be
     // the index's own), else the index's copy, checked against its record.
-    let (mut writer, model) = if meta_path.exists() {
+    let (writer, model) = if meta_path.exists() {
         let w = IndexWriter::open(dir)?;
         let model = match model {
             Some(m) => {
@@ -129,20 +123,23 @@ pub fn add_images(
             bail!("{}: the index keeps the local features of {have}, not {want}; build a new index to change them", dir.display());
         }
     }
-    let factory = writer.meta().factory.clone();
+    Ok((writer, model, keep))
+}
 
-    let mut report = BuildReport { total: images.len(), ..Default::default() };
-    let mut seen = std::collections::HashSet::new();
-    let todo: Vec<&Place> = images
-        .iter()
-        .filter(|im| {
-            let fresh = !writer.is_committed(im) && seen.insert(im.id.clone());
-            if !fresh {
-                report.already += 1;
-            }
-            fresh
-        })
-        .collect();
+/// Adds `images` to the index in `dir`, creating it with `model` if it does not exist yet. With
+/// an existing index, `model` may be omitted; if given it must be byte-identical to the index's.
+pub fn add_images(
+    home: &Path,
+    dir: &Path,
+    model: Option<&Path>,
+    images: &[Place],
+    opts: &BuildOptions,
+    mut progress: impl FnMut(BuildProgress),
+) -> Result<BuildReport> {
+    let (mut writer, model, keep) = open_writer(dir, model, opts)?;
+    let fresh = fresh(&writer, images);
+    let mut report = BuildReport { total: images.len(), already: images.len() - fresh.len(), ..Default::default() };
+    let todo: Vec<&Place> = fresh.iter().map(|&i| &images[i]).collect();
     progress(BuildProgress::Start { total: images.len(), todo: todo.len() });
 
     if !todo.is_empty() {
@@ -205,16 +202,81 @@ pub fn add_images(
             progress(BuildProgress::Committed { len: writer.len() });
         }
     }
+    finish(&mut writer, opts, report, &mut progress)
+}
+
+/// The positions in `items` still to add: not committed by an earlier run, and the first of
+/// any listed twice.
+fn fresh(writer: &IndexWriter, items: &[Place]) -> Vec<usize> {
+    let mut seen = std::collections::HashSet::new();
+    (0..items.len()).filter(|&i| !writer.is_committed(&items[i]) && seen.insert(items[i].id.as_str())).collect()
+}
+
+/// Trains the search structure when the factory needs one and it has not been trained yet (or
+/// `retrain` asks): an already trained structure takes later images into its lists on load
+/// (`IndexReader::index`); retraining is only asked for explicitly, as it changes the quantisers.
+fn finish(writer: &mut IndexWriter, opts: &BuildOptions, mut report: BuildReport, progress: &mut impl FnMut(BuildProgress)) -> Result<BuildReport> {
     report.len = writer.len();
-    // An already trained structure takes later images into its lists on load (`IndexReader::index`);
-    // retraining is only asked for explicitly, as it changes the quantisers.
-    let untrained = writer.meta().trained.is_none();
-    if opts.train && needs_training(&factory)? && report.len > 0 && (untrained || opts.retrain) {
+    let factory = writer.meta().factory.clone();
+    if opts.train && needs_training(&factory)? && report.len > 0 && (writer.meta().trained.is_none() || opts.retrain) {
         progress(BuildProgress::Training { len: report.len });
         writer.build_index(opts.seed).with_context(|| format!("training {factory} on {} vectors", report.len))?;
         report.trained = true;
     }
     Ok(report)
+}
+
+/// Adds precomputed global descriptors (row i describes `items[i]`; e.g. the `.npy` that
+/// `vpr describe` writes with the same model, on this or other machines) to the index in `dir`,
+/// creating it with `model` if it does not exist yet, as [`add_images`] does with images. The
+/// rows must have the model's output dimension and be finite; the model cannot check that they
+/// came from it, so the caller vouches for that. Resumable like [`add_images`]: rows whose item
+/// is already committed are skipped. An index that keeps local features for re-ranking cannot
+/// take rows without them.
+pub fn add_descriptors(
+    dir: &Path,
+    model: Option<&Path>,
+    items: &[Place],
+    vectors: ndarray::ArrayView2<f32>,
+    opts: &BuildOptions,
+    mut progress: impl FnMut(BuildProgress),
+) -> Result<BuildReport> {
+    if vectors.nrows() != items.len() {
+        bail!("{} descriptor rows for {} images", vectors.nrows(), items.len());
+    }
+    if opts.local_features.is_some() {
+        bail!("precomputed descriptors carry no local features, so an index of them cannot re-rank; index the images instead");
+    }
+    let (mut writer, model, keep) = open_writer(dir, model, opts)?;
+    if let Some(k) = keep {
+        bail!("{}: this index keeps local features for {k}, which precomputed descriptors do not carry; add the images instead", dir.display());
+    }
+    let d = model.header.output_dim;
+    if vectors.ncols() != d {
+        bail!("the descriptors have {} dimensions, but the index's model ({}) describes images with {d}", vectors.ncols(), model.header.pipeline);
+    }
+    if let Some(r) = vectors.rows().into_iter().position(|r| r.iter().any(|v| !v.is_finite())) {
+        bail!("descriptor row {r} ({}) is not finite", items[r].id);
+    }
+    let todo = fresh(&writer, items);
+    let mut report = BuildReport { total: items.len(), already: items.len() - todo.len(), ..Default::default() };
+    progress(BuildProgress::Start { total: items.len(), todo: todo.len() });
+    for chunk in todo.chunks(opts.commit_every.max(1)) {
+        let mut data = Vec::with_capacity(chunk.len() * d);
+        for &i in chunk {
+            data.extend(vectors.row(i).iter());
+        }
+        let rows = Array2::from_shape_vec((chunk.len(), d), data)?;
+        let batch: Vec<Place> = chunk.iter().map(|&i| items[i].clone()).collect();
+        let r = writer.add_with(rows.view(), &batch, None)?;
+        report.added += r.added;
+        report.already += r.skipped;
+        for _ in chunk {
+            progress(BuildProgress::Image);
+        }
+        progress(BuildProgress::Committed { len: writer.len() });
+    }
+    finish(&mut writer, opts, report, &mut progress)
 }
 
 /// An image's local features as the index keeps them: unit rows quantised to 8 bits with one

@@ -10,5 +10,5 @@ pub mod artefact;
 pub mod build;
 pub mod locator;
 
-pub use build::{add_images, BuildOptions, BuildProgress, BuildReport};
+pub use build::{add_descriptors, add_images, BuildOptions, BuildProgress, BuildReport};
 pub use locator::{Located, Locator, LocatorOptions, Match, Rerank, Timings};

@@ -52,6 +52,34 @@ pub struct Config {
     pub thumb_side: u32,
     /// Byte bound of the thumbnail cache.
     pub thumb_cache_bytes: usize,
+    /// A map tile server for street context under the page's map, as a URL template with
+    /// `{z}`, `{x}`, `{y}` (e.g. `https://tile.example.org/{z}/{x}/{y}.png`). Off by default:
+    /// the page then draws the database alone and asks no other server for anything.
+    pub tile_url: Option<String>,
+}
+
+/// Checks a tile URL template: http(s), a host, and `{z}`, `{x}`, `{y}` in it.
+pub fn check_tile_url(t: &str) -> Result<(), String> {
+    if url_origin(t).is_none() {
+        return Err(format!("{t:?} is not an http:// or https:// URL with a host"));
+    }
+    for k in ["{z}", "{x}", "{y}"] {
+        if !t.contains(k) {
+            return Err(format!("{t:?} has no {k}: a tile URL template names {{z}}, {{x}} and {{y}}, e.g. https://tile.example.org/{{z}}/{{x}}/{{y}}.png"));
+        }
+    }
+    Ok(())
+}
+
+/// `scheme://host[:port]` of an http(s) URL whose host part is plain (letters, digits, `.-:[]`).
+pub fn url_origin(t: &str) -> Option<String> {
+    let (scheme, rest) = t.split_once("://")?;
+    if scheme != "http" && scheme != "https" {
+        return None;
+    }
+    let host = rest.split('/').next()?;
+    let plain = !host.is_empty() && host.bytes().all(|b| b.is_ascii_alphanumeric() || b".-:[]".contains(&b));
+    plain.then(|| format!("{scheme}://{host}"))
 }
 
 impl Default for Config {
@@ -69,6 +97,7 @@ impl Default for Config {
             max_top: 100,
             thumb_side: 256,
             thumb_cache_bytes: 32 << 20,
+            tile_url: None,
         }
     }
 }

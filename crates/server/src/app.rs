@@ -15,7 +15,8 @@ use vpr_core::Place;
 use crate::error::{ApiError, ErrorCode};
 use crate::metrics::HttpMetrics;
 use crate::thumbs::ThumbCache;
-use crate::{images, locate, pages, Config, LocateService};
+use crate::map::MapPoints;
+use crate::{images, locate, map, pages, Config, LocateService};
 
 pub(crate) struct App {
     pub(crate) svc: Arc<dyn LocateService>,
@@ -26,6 +27,9 @@ pub(crate) struct App {
     pub(crate) work: Arc<Semaphore>,
     pub(crate) thumb_work: Arc<Semaphore>,
     pub(crate) thumbs: ThumbCache,
+    pub(crate) map: MapPoints,
+    /// The page's Content-Security-Policy (it names the tile server, when there is one).
+    pub(crate) csp: HeaderValue,
 }
 
 /// The service's router. `svc` is shared by every request.
@@ -37,7 +41,10 @@ pub fn router(svc: Arc<dyn LocateService>, cfg: Config) -> Router {
         by_id.entry(it.id.clone()).or_insert(i);
     }
     let cfg = Config { workers: cfg.workers.max(1), ..cfg };
+    let csp = page_csp(cfg.tile_url.as_deref());
     let app = Arc::new(App {
+        map: MapPoints::new(&items),
+        csp,
         svc,
         items,
         by_id,
@@ -56,6 +63,8 @@ pub fn router(svc: Arc<dyn LocateService>, cfg: Config) -> Router {
         .route("/metrics", get(pages::metrics_text))
         .route("/v1/locate", post(locate::locate))
         .route("/v1/items", get(images::items_list))
+        .route("/v1/map", get(map::summary))
+        .route("/v1/map/points", get(map::points))
         .route("/v1/images/{id}", get(images::image_file))
         .route("/v1/images/{id}/thumbnail", get(images::thumbnail))
         .fallback(pages::not_found)
@@ -86,8 +95,14 @@ fn panic_response(err: Box<dyn std::any::Any + Send + 'static>) -> Response {
 
 /// The page's Content-Security-Policy: everything from this origin only (the page is one file
 /// with its script and style inline; images are database thumbnails or the user's own photo as
-/// a blob/data URL); no framing, no form posts elsewhere.
-const PAGE_CSP: &str = "default-src 'none'; script-src 'self' 'unsafe-inline'; style-src 'self' 'unsafe-inline'; img-src 'self' data: blob:; connect-src 'self'; base-uri 'none'; form-action 'self'; frame-ancestors 'none'";
+/// a blob/data URL), plus map tiles from the one tile server the operator configured; no
+/// framing, no form posts elsewhere.
+fn page_csp(tile_url: Option<&str>) -> HeaderValue {
+    let tiles = tile_url.and_then(crate::api::url_origin).map(|o| format!(" {o}")).unwrap_or_default();
+    let csp = format!("default-src 'none'; script-src 'self' 'unsafe-inline'; style-src 'self' 'unsafe-inline'; img-src 'self' data: blob:{tiles}; connect-src 'self'; base-uri 'none'; form-action 'self'; frame-ancestors 'none'");
+    // The origin is checked to be plain URL characters (api::url_origin), so this cannot fail.
+    HeaderValue::from_str(&csp).unwrap_or(HeaderValue::from_static("default-src 'none'"))
+}
 
 /// Request ids: a per-process prefix (start time) and a counter, so ids from two runs of the
 /// service do not collide in one log.
@@ -139,7 +154,7 @@ async fn track(State(app): State<Arc<App>>, req: Request, next: Next) -> Respons
     h.insert(header::X_FRAME_OPTIONS, HeaderValue::from_static("DENY"));
     let html = h.get(header::CONTENT_TYPE).and_then(|v| v.to_str().ok()).is_some_and(|v| v.starts_with("text/html"));
     if html {
-        h.insert(header::CONTENT_SECURITY_POLICY, HeaderValue::from_static(PAGE_CSP));
+        h.insert(header::CONTENT_SECURITY_POLICY, app.csp.clone());
     }
     resp
 }

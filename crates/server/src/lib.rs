@@ -11,7 +11,10 @@
 //! - `GET /` — the web page (self-contained HTML/JS/CSS, no CDN);
 //! - `POST /v1/locate[?top=N]` — body: image bytes (`image/jpeg|png|webp`,
 //!   `application/octet-stream`) or `multipart/form-data` with an `image` field (and optional `top`);
-//! - `GET /v1/items` — the database (ids, positions, image URLs) for the map;
+//! - `GET /v1/items` — the whole database (ids, positions, image URLs);
+//! - `GET /v1/map` and `GET /v1/map/points?bbox=x0,y0,x1,y1&cell=C` — the map: its plane, and
+//!   the positions inside a box binned into cells (level of detail, so a city's 259,040 images
+//!   arrive as a few thousand cells at the city-wide zoom);
 //! - `GET /v1/images/{id}` and `GET /v1/images/{id}/thumbnail[?size=N]` — database images by id
 //!   only: a request never names a file, so there is no path to traverse;
 //! - `GET /healthz`, `GET /metrics` (Prometheus text).
@@ -23,12 +26,13 @@ pub mod error;
 mod images;
 pub mod load;
 mod locate;
+pub mod map;
 pub mod metrics;
 mod pages;
 pub mod thumbs;
 mod upload;
 
-pub use api::{Config, LocateService, Outcome};
+pub use api::{check_tile_url, Config, LocateService, Outcome};
 pub use app::{router, serve};
 pub use images::encode_id;
 pub use vpr_core::{Estimate, Match, Place};
@@ -46,6 +50,19 @@ mod tests {
         assert_eq!(encode_id("sub/dir x/@1@2@.jpg"), "sub%2Fdir%20x%2F%401%402%40.jpg");
         assert_eq!(encode_id("../etc"), "..%2Fetc");
         assert_eq!(encode_id("é"), "%C3%A9");
+    }
+
+    #[test]
+    fn tile_urls_are_http_templates_with_a_plain_host() {
+        use crate::api::{check_tile_url, url_origin};
+        assert!(check_tile_url("https://tile.example.org/{z}/{x}/{y}.png").is_ok());
+        assert_eq!(url_origin("http://127.0.0.1:8081/{z}/{x}/{y}.png").as_deref(), Some("http://127.0.0.1:8081"));
+        assert!(check_tile_url("https://tile.example.org/{z}/{x}.png").unwrap_err().contains("no {y}"));
+        assert!(check_tile_url("javascript:alert(1)//{z}{x}{y}").unwrap_err().contains("not an http"));
+        assert!(check_tile_url("ftp://tiles/{z}/{x}/{y}").is_err());
+        // Nothing that could end the policy's directive or add a source sneaks into the CSP.
+        assert!(check_tile_url("https://a.org;script-src *'/{z}/{x}/{y}").is_err());
+        assert!(check_tile_url("https:///{z}/{x}/{y}").is_err());
     }
 
     #[test]

@@ -30,7 +30,7 @@ pub(crate) async fn page() -> Response {
 }
 
 pub(crate) async fn not_found() -> ApiError {
-    ApiError::new(ErrorCode::NotFound, "no such route; see GET / for the page and /v1/locate, /v1/items, /v1/images/{id}, /healthz, /metrics")
+    ApiError::new(ErrorCode::NotFound, "no such route; see GET / for the page and /v1/locate, /v1/items, /v1/map, /v1/map/points, /v1/images/{id}, /healthz, /metrics")
 }
 
 pub(crate) async fn method_not_allowed() -> Response {

@@ -7,7 +7,7 @@ use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use vpr_core::Place;
 use vpr_dataset::Position;
-use vpr_locate::{add_images, BuildOptions, BuildProgress};
+use vpr_locate::{add_descriptors, add_images, BuildOptions, BuildProgress};
 
 #[derive(Subcommand)]
 pub enum IndexCmd {
@@ -33,8 +33,14 @@ pub struct CompactArgs {
 #[derive(Args)]
 pub struct Source {
     /// Images: folders (searched recursively), files, or a .txt list of paths.
-    #[arg(long, num_args = 1.., required_unless_present = "dataset", conflicts_with = "dataset")]
+    #[arg(long, num_args = 1.., required_unless_present_any = ["dataset", "descriptors"], conflicts_with_all = ["dataset", "descriptors"])]
     images: Vec<PathBuf>,
+    /// Precomputed descriptors instead of images: the N x D float32 .npy that `vpr describe`
+    /// writes with the index's model (e.g. on several machines, one share of the images each),
+    /// its rows' image paths read from the .txt of the same name. Nothing is described again;
+    /// the rows must come from the same model (their dimension is checked).
+    #[arg(long, conflicts_with = "dataset")]
+    descriptors: Option<PathBuf>,
     /// A dataset in any layout `vpr eval` reads (VPR-Bench, gt.csv, database.csv, @UTM@ names,
     /// Patch-NetVLAD .npz, Daejeon520, manifest.json): its database images are indexed with
     /// their positions.
@@ -43,7 +49,7 @@ pub struct Source {
     /// CSV with a path column and lat/lon or UTM columns (optional heading/yaw) giving the
     /// positions of --images, matched by path relative to the CSV's folder or by file name.
     /// Without it, positions come from `@UTM_east@UTM_north@zone@band@lat@lon@` file names.
-    #[arg(long, requires = "images")]
+    #[arg(long, conflicts_with = "dataset")]
     positions: Option<PathBuf>,
 }
 
@@ -114,12 +120,12 @@ pub fn run(home: &Path, cmd: IndexCmd) -> Result<()> {
             let images = db_images(&a.source)?;
             let mut opts = options(&a.run, a.factory, false);
             opts.local_features = a.rerank.as_deref().map(|r| r.parse().map_err(|e: String| anyhow::anyhow!("--rerank: {e}"))).transpose()?;
-            build(home, &a.out, Some(&a.model), &images, &opts)
+            build(home, &a.out, Some(&a.model), &images, a.source.descriptors.as_deref(), &opts)
         }
         IndexCmd::Add(a) => {
             let images = db_images(&a.source)?;
             let opts = options(&a.run, "Flat".into(), a.retrain);
-            build(home, &a.index, None, &images, &opts)
+            build(home, &a.index, None, &images, a.source.descriptors.as_deref(), &opts)
         }
         IndexCmd::Info(a) => info(&a.index, a.json),
         IndexCmd::Compact(a) => {
@@ -137,13 +143,14 @@ fn options(r: &RunArgs, factory: String, retrain: bool) -> BuildOptions {
     BuildOptions { factory, commit_every: r.commit_every, batch: r.batch, threads, seed: r.seed, train: true, retrain, local_features: None }
 }
 
-fn build(home: &Path, dir: &Path, model: Option<&Path>, images: &[Place], opts: &BuildOptions) -> Result<()> {
+/// Indexes `images`: described here, or their rows of the `descriptors` .npy.
+fn build(home: &Path, dir: &Path, model: Option<&Path>, images: &[Place], descriptors: Option<&Path>, opts: &BuildOptions) -> Result<()> {
     if images.is_empty() {
         bail!("no database images given");
     }
     let bar = progress(0, "indexing");
     let t = std::time::Instant::now();
-    let report = add_images(home, dir, model, images, opts, |p| match p {
+    let on_progress = |p| match p {
         BuildProgress::Start { total, todo } => {
             bar.set_length(todo);
             if todo < total {
@@ -153,7 +160,14 @@ fn build(home: &Path, dir: &Path, model: Option<&Path>, images: &[Place], opts: 
         BuildProgress::Image => bar.inc(1),
         BuildProgress::Committed { len } => bar.set_message(format!("{len} committed")),
         BuildProgress::Training { len } => tracing::info!("training the search structure on {len} vectors"),
-    })?;
+    };
+    let report = match descriptors {
+        None => add_images(home, dir, model, images, opts, on_progress)?,
+        Some(npy) => {
+            let rows = read_descriptors(npy, images.len())?;
+            add_descriptors(dir, model, images, rows.view(), opts, on_progress)?
+        }
+    };
     bar.finish_and_clear();
     for (path, why) in &report.failed {
         tracing::warn!("skipped {}: {why}", path.display());
@@ -189,6 +203,24 @@ pub fn dataset_images(ds_path: &Path) -> Result<Vec<Place>> {
         .collect()
 }
 
+/// The N x D rows of a descriptors .npy, checked against the `n` paths listed beside it.
+fn read_descriptors(npy: &Path, n: usize) -> Result<ndarray::Array2<f32>> {
+    let (shape, data) = vpr_data::npy::read::<f32>(npy).with_context(|| format!("{}: cannot read descriptors", npy.display()))?;
+    let [rows, d] = shape[..] else { bail!("{}: descriptors must be a 2-D array (images x dimensions), not shape {shape:?}", npy.display()) };
+    if rows != n {
+        bail!("{}: {rows} descriptor rows, but {} lists {n} images", npy.display(), npy.with_extension("txt").display());
+    }
+    Ok(ndarray::Array2::from_shape_vec((rows, d), data)?)
+}
+
+/// The image paths of a descriptors .npy's rows: its .txt (one path per line, as `vpr describe`
+/// writes them: relative ones are relative to the working directory); ids are the paths as written.
+fn descriptor_rows(npy: &Path) -> Result<Vec<(PathBuf, String)>> {
+    let list = npy.with_extension("txt");
+    let text = std::fs::read_to_string(&list).with_context(|| format!("{}: cannot read the image list of {} (`vpr describe` writes it beside the .npy)", list.display(), npy.display()))?;
+    Ok(text.lines().filter(|l| !l.trim().is_empty()).map(|l| (PathBuf::from(l), l.to_string())).collect())
+}
+
 /// The database images of a source, with absolute paths (the index outlives the working directory).
 pub fn db_images(s: &Source) -> Result<Vec<Place>> {
     if let Some(ds_path) = &s.dataset {
@@ -196,7 +228,9 @@ pub fn db_images(s: &Source) -> Result<Vec<Place>> {
     }
     // (file, id): a list's entries are identified as written; folder contents by their path
     // below the folder given.
-    let files: Vec<(PathBuf, String)> = if s.images.len() == 1 && is_image_list(&s.images[0]) {
+    let files: Vec<(PathBuf, String)> = if let Some(npy) = &s.descriptors {
+        descriptor_rows(npy)?
+    } else if s.images.len() == 1 && is_image_list(&s.images[0]) {
         read_image_list(&s.images[0])?
     } else {
         let roots: Vec<PathBuf> = s.images.iter().map(|p| if p.is_dir() { p.clone() } else { p.parent().map(Path::to_path_buf).unwrap_or_default() }).collect();

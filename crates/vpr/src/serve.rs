@@ -57,6 +57,11 @@ struct RunArgs {
     /// Whole-request timeout in seconds (upload, queue and work).
     #[arg(long, default_value_t = 30.0)]
     timeout_s: f64,
+    /// Street context under the page's map from this tile server, a URL template with {z}, {x},
+    /// {y} (e.g. `https://tile.example.org/{z}/{x}/{y}.png`; mind the server's usage policy).
+    /// Off by default: the page then asks no other server for anything.
+    #[arg(long, value_name = "URL_TEMPLATE")]
+    tiles: Option<String>,
     #[command(flatten)]
     rank: RankArgs,
 }
@@ -155,6 +160,9 @@ fn serve(home: &Path, a: RunArgs) -> Result<()> {
     if a.workers == 0 || a.rank.top == 0 || a.timeout_s <= 0.0 || a.max_upload_mb == 0 {
         bail!("--workers, --top, --timeout-s and --max-upload-mb must be positive");
     }
+    if let Some(t) = &a.tiles {
+        vpr_server::check_tile_url(t).map_err(|e| anyhow::anyhow!("--tiles: {e}"))?;
+    }
     let cores = std::thread::available_parallelism().map_or(2, |n| n.get());
     let threads = a.threads.unwrap_or((cores / a.workers).max(1));
     let limits = vpr_data::ImageLimits { max_side: a.max_side, max_pixels: a.max_megapixels.saturating_mul(1_000_000) };
@@ -179,6 +187,7 @@ fn serve(home: &Path, a: RunArgs) -> Result<()> {
         queue: a.queue,
         request_timeout: Duration::from_secs_f64(a.timeout_s),
         default_top: a.rank.top.min(100),
+        tile_url: a.tiles.clone(),
         ..Default::default()
     };
     let router = vpr_server::router(svc, cfg);

@@ -107,6 +107,74 @@ fn build_query_and_info_on_gardens_point() {
     assert!(!o.status.success() && text(&o).contains("truncated"), "{}", text(&o));
 }
 
+/// `vpr describe` on one machine, `vpr index build --descriptors` on another: the index holds
+/// the same images at the same positions and answers queries exactly as one built from the
+/// images; wrong inputs are refused by name.
+#[test]
+fn an_index_built_from_described_rows_answers_like_one_built_from_images() {
+    let d = tempfile::tempdir().unwrap();
+    let model = d.path().join("sf.vprm");
+    train(&shared("sf-toy/database"), "effnet-lite0/s16/top500/pca40 | vlad(k=16) | none", &model);
+    let db = shared("sf-toy/database");
+    let positions = d.path().join("positions.csv");
+    // Positions by file name, for every sf-toy image (made up: the set has none), so the
+    // descriptor path's position matching is checked too.
+    let names: Vec<String> = std::fs::read_dir(&db).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).collect();
+    let mut csv = String::from("path,lat,lon\n");
+    for (i, n) in names.iter().enumerate() {
+        csv.push_str(&format!("{n},{},{}\n", 37.77 + i as f64 * 1e-4, -122.42));
+    }
+    std::fs::write(&positions, csv).unwrap();
+    let from_images = d.path().join("from-images");
+    let o = vpr(&["index", "build", "--model", s(&model), "--images", s(&db), "--positions", s(&positions), "--out", s(&from_images)]);
+    assert!(o.status.success(), "{}", text(&o));
+    let npy = d.path().join("rows.npy");
+    let o = vpr(&["describe", "--model", s(&model), "--out", s(&npy), s(&db)]);
+    assert!(o.status.success(), "{}", text(&o));
+    let from_rows = d.path().join("from-rows");
+    let o = vpr(&["index", "build", "--model", s(&model), "--descriptors", s(&npy), "--positions", s(&positions), "--out", s(&from_rows), "--commit-every", "5"]);
+    assert!(o.status.success() && text(&o).contains(&format!("{} images ({} added", names.len(), names.len())), "{}", text(&o));
+    let info = |idx: &Path| -> serde_json::Value {
+        let o = vpr(&["index", "info", "--index", s(idx), "--json"]);
+        serde_json::from_slice(&o.stdout).unwrap()
+    };
+    assert_eq!(info(&from_rows)["with_position"], names.len(), "positions matched by file name");
+    // Resumable like a build from images: a second run adds nothing.
+    let o = vpr(&["index", "build", "--model", s(&model), "--descriptors", s(&npy), "--out", s(&from_rows)]);
+    assert!(o.status.success() && text(&o).contains("(0 added"), "{}", text(&o));
+    let query = |idx: &Path| -> Vec<(String, f64)> {
+        let json = idx.with_extension("json");
+        let o = vpr(&["query", "--index", s(idx), s(&shared("tokyo-pair/query/tokyo_query.jpg")), s(&shared("sf-toy/database")), "--top", "5", "--json", s(&json)]);
+        assert!(o.status.success(), "{}", text(&o));
+        let res: Vec<serde_json::Value> = serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
+        res.iter()
+            .flat_map(|r| r["matches"].as_array().unwrap().iter().map(|m| (Path::new(m["id"].as_str().unwrap()).file_name().unwrap().to_string_lossy().into_owned(), m["score"].as_f64().unwrap())).collect::<Vec<_>>())
+            .collect()
+    };
+    let (a, b) = (query(&from_images), query(&from_rows));
+    assert_eq!(a.len(), b.len());
+    for (x, y) in a.iter().zip(&b) {
+        assert!(x.0 == y.0 && (x.1 - y.1).abs() < 1e-5, "{a:?}\n{b:?}");
+    }
+
+    // Rows of another dimension (another model) are refused, naming both numbers; so are a
+    // missing row list, a row count that disagrees with it, and asking for re-ranking.
+    let other = d.path().join("other.vprm");
+    train(&shared("sf-toy/database"), "effnet-lite0/s16/top500/pca40 | vlad(k=8) | none", &other);
+    let o = vpr(&["index", "build", "--model", s(&other), "--descriptors", s(&npy), "--out", s(&d.path().join("x1"))]);
+    assert!(!o.status.success() && text(&o).contains("640 dimensions") && text(&o).contains("320"), "{}", text(&o));
+    std::fs::rename(npy.with_extension("txt"), d.path().join("moved.txt")).unwrap();
+    let o = vpr(&["index", "build", "--model", s(&model), "--descriptors", s(&npy), "--out", s(&d.path().join("x2"))]);
+    assert!(!o.status.success() && text(&o).contains("rows.txt"), "{}", text(&o));
+    std::fs::write(npy.with_extension("txt"), "a.jpg\nb.jpg\n").unwrap();
+    let o = vpr(&["index", "build", "--model", s(&model), "--descriptors", s(&npy), "--out", s(&d.path().join("x3"))]);
+    assert!(!o.status.success() && text(&o).contains("lists 2 images"), "{}", text(&o));
+    std::fs::rename(d.path().join("moved.txt"), npy.with_extension("txt")).unwrap();
+    let o = vpr(&["index", "build", "--model", s(&model), "--descriptors", s(&npy), "--rerank", "rerank(xfeat;k=10)", "--out", s(&d.path().join("x4"))]);
+    assert!(!o.status.success() && text(&o).contains("cannot re-rank"), "{}", text(&o));
+    assert!(!text(&o).contains("panicked"));
+}
+
 /// An index built with `--rerank` keeps every image's XFeat features (reported by `index info`)
 /// and re-ranks queries with them by default; `--no-rerank` gives the first-stage order; an index
 /// without stored features refuses `--rerank` with a clear error.

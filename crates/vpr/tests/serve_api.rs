@@ -134,6 +134,15 @@ fn locate_returns_the_place_and_its_evidence() {
     // The page may load nothing from elsewhere and may not be framed; every answer has an id.
     let csp = page.header("content-security-policy").unwrap_or("");
     assert!(csp.contains("default-src 'none'") && csp.contains("frame-ancestors 'none'") && csp.contains("connect-src 'self'"), "{csp}");
+    assert!(csp.contains("img-src 'self' data: blob:;"), "no tile server configured, no other image origin: {csp}");
+    // The map: its summary, and the one positioned image (Tokyo) in a box around the origin of
+    // the plane (the database's mean position: that image).
+    let summary = get(addr, "/v1/map").json().unwrap();
+    assert_eq!((summary["count"].as_u64(), summary["with_position"].as_u64(), summary["plane"]["kind"].as_str()), (Some(18), Some(1), Some("geo")));
+    assert!(summary["tiles"].is_null());
+    let cells = get(addr, "/v1/map/points?bbox=-10,-10,10,10&cell=1").json().unwrap();
+    assert_eq!(cells["ids"], serde_json::json!([TOKYO_DB_ID]), "{cells}");
+    assert_eq!(cells["points"].as_array().unwrap().len(), 3);
     assert_eq!(page.header("x-frame-options"), Some("DENY"));
     assert_eq!(page.header("x-content-type-options"), Some("nosniff"));
     let id_page = page.header("x-request-id").unwrap_or("").to_string();
@@ -220,6 +229,20 @@ fn every_bad_request_is_a_json_error_and_the_server_lives_on() {
         ("top=abc", "image/jpeg", "/v1/locate?top=abc", small.clone(), 400, "bad_request", "top must be"),
         ("top=1000", "image/jpeg", "/v1/locate?top=1000", small.clone(), 400, "bad_request", "1..=100"),
     ];
+    // The map's cells: a malformed box or cell is a 400 naming what is wrong.
+    for (q, words) in [
+        ("/v1/map/points", "needs bbox"),
+        ("/v1/map/points?bbox=1,2,3&cell=1", "four numbers"),
+        ("/v1/map/points?bbox=a,b,c,d&cell=1", "numbers"),
+        ("/v1/map/points?bbox=0,0,-1,1&cell=1", "x0 < x1"),
+        ("/v1/map/points?bbox=0,0,1,1&cell=0", "positive"),
+        ("/v1/map/points?bbox=0,0,1e9,1e9&cell=1", "cells is more than"),
+        ("/v1/map/points?bbox=0,0,1,1&cell=1&zoom=3", "unknown parameter"),
+    ] {
+        let a = get(addr, q);
+        assert_eq!((a.status, error_code(&a).as_str()), (400, "bad_request"), "{q}: {}", a.text());
+        assert!(a.text().contains(words), "{q}: {}", a.text());
+    }
     for (what, ct, path, body, status, code, words) in cases {
         let a = post(addr, path, ct, body);
         assert_eq!(a.status, status, "{what}: {}", a.text());

@@ -1,8 +1,17 @@
 //! End to end in a real browser: headless Chromium (Debian package `chromium`), driven through the
-//! DevTools protocol, opens the page of `vpr serve` on the small real index, first uploads a
-//! broken file (the page must show the server's error), then the Tokyo 24/7 phone photo through
-//! the file input, waits for the answer, checks the top match and the estimate on the page
-//! against the API, zooms the map, and saves a screenshot to target/tmp/serve-browser.png.
+//! DevTools protocol.
+//!
+//! 1. The page of `vpr serve` on the small real index: first a broken file (the page must show
+//!    the server's error), then the Tokyo 24/7 phone photo through the file input; the top match
+//!    and the estimate on the page are checked against the API, the map is zoomed, then two
+//!    photos are chosen at once (a Lund street photo with EXIF GPS and the Tokyo photo again):
+//!    both are located one after the other and the Lund one shows its error against its GPS. A
+//!    screenshot goes to target/tmp/serve-browser.png.
+//! 2. The map at city scale: an index of 259,040 entries at the Daejeon520 panorama positions
+//!    (32,380 panoramas x 8 yaws, the paper's city; the descriptors are synthetic: the map only
+//!    needs positions), built with `vpr index build --descriptors`, with a local tile server
+//!    behind `--tiles`: the first draw and each pan and zoom, measured in the page from the view
+//!    change to the canvas drawn with the server's fresh cells, stay under 200 ms.
 //!
 //! Skips (with a message) only when no Chromium is installed; `VPR_CHROMIUM` names another binary.
 
@@ -151,21 +160,49 @@ impl Browser {
     }
 
     fn choose_file(&mut self, path: &std::path::Path) {
+        self.choose_files(&[path]);
+    }
+
+    fn choose_files(&mut self, paths: &[&std::path::Path]) {
         let doc = self.call("DOM.getDocument", json!({ "depth": 0 }));
         let input = self.call("DOM.querySelector", json!({ "nodeId": doc["root"]["nodeId"], "selector": "#file" }));
-        // Exactly what choosing a file in the dialog does: sets the input's files and fires change.
-        self.call("DOM.setFileInputFiles", json!({ "nodeId": input["nodeId"], "files": [path.display().to_string()] }));
+        // Exactly what choosing files in the dialog does: sets the input's files and fires change.
+        let files: Vec<String> = paths.iter().map(|p| p.display().to_string()).collect();
+        self.call("DOM.setFileInputFiles", json!({ "nodeId": input["nodeId"], "files": files }));
     }
+
+    /// A page of `addr` in a fresh target of the given size.
+    fn open(&mut self, addr: std::net::SocketAddr, width: u32, height: u32) {
+        let target = self.call("Target.createTarget", json!({ "url": "about:blank" }));
+        let attached = self.call("Target.attachToTarget", json!({ "targetId": target["targetId"], "flatten": true }));
+        self.session = attached["sessionId"].as_str().map(String::from);
+        self.call("Emulation.setDeviceMetricsOverride", json!({ "width": width, "height": height, "deviceScaleFactor": 1, "mobile": false }));
+        self.call("Page.enable", json!({}));
+        self.call("Runtime.enable", json!({}));
+        self.call("Page.navigate", json!({ "url": format!("http://{addr}/") }));
+        self.wait_for("!!(window.vprState && window.vprState.ready && window.vprState.map.settled)", "document.readyState", Duration::from_secs(60));
+    }
+}
+
+/// The two tests take turns: the city test measures milliseconds, which the other test's CNN
+/// work on the same two cores would distort.
+static ONE_AT_A_TIME: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+/// Chromium, or None when the test may skip (not in CI).
+fn chromium_or_skip() -> Option<PathBuf> {
+    let bin = find_chromium();
+    if bin.is_none() {
+        // CI installs Chromium (.ci/run), so there a missing browser is a failure, not a skip.
+        assert!(std::env::var_os("CI").is_none(), "CI is set but no Chromium is installed (.ci/run installs Debian's `chromium`)");
+        eprintln!("SKIPPED: no Chromium found (install Debian's `chromium` package, or set VPR_CHROMIUM)");
+    }
+    bin
 }
 
 #[test]
 fn the_page_locates_a_photo_and_draws_the_estimate() {
-    let Some(bin) = find_chromium() else {
-        // CI installs Chromium (.ci/run), so there a missing browser is a failure, not a skip.
-        assert!(std::env::var_os("CI").is_none(), "CI is set but no Chromium is installed (.ci/run installs Debian's `chromium`)");
-        eprintln!("SKIPPED: no Chromium found (install Debian's `chromium` package, or set VPR_CHROMIUM)");
-        return;
-    };
+    let Some(bin) = chromium_or_skip() else { return };
+    let _turn = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
     let srv = Server::start(&[]);
     // Canonical: Chromium cannot read a chosen file through a path with `..` in it.
     let photo = std::fs::canonicalize(shared("tokyo-pair/query/tokyo_query.jpg")).unwrap();
@@ -184,17 +221,11 @@ fn the_page_locates_a_photo_and_draws_the_estimate() {
     assert_eq!(api["matches"][0]["id"], TOKYO_DB_ID);
 
     let mut b = Browser::launch(&bin);
-    let target = b.call("Target.createTarget", json!({ "url": "about:blank" }));
-    let attached = b.call("Target.attachToTarget", json!({ "targetId": target["targetId"], "flatten": true }));
-    b.session = attached["sessionId"].as_str().map(String::from);
-    b.call("Emulation.setDeviceMetricsOverride", json!({ "width": 1280, "height": 1100, "deviceScaleFactor": 1, "mobile": false }));
-    b.call("Page.enable", json!({}));
-    b.call("Runtime.enable", json!({}));
-    b.call("Page.navigate", json!({ "url": format!("http://{}/", srv.addr) }));
-    b.wait_for("!!(window.vprState && window.vprState.ready)", "document.readyState", Duration::from_secs(30));
+    b.open(srv.addr, 1280, 1100);
     let dbinfo = b.eval("document.getElementById('dbinfo').textContent");
     assert_eq!(dbinfo, "18 database images, 1 with GPS", "{dbinfo}");
-    assert_eq!(b.eval("document.querySelectorAll('#map circle.db').length"), 1, "the one positioned image is on the map");
+    assert_eq!(b.eval("window.vprState.map.points + window.vprState.map.clusters"), 1, "the one positioned image is on the map");
+    assert_eq!(b.eval("window.vprState.map.tiles.requested"), 0, "no tile server configured, none asked");
 
     // A broken file: the page shows the server's error, by name.
     let dir = tempfile::tempdir().unwrap();
@@ -280,6 +311,27 @@ fn the_page_locates_a_photo_and_draws_the_estimate() {
     let r2 = b.eval("document.getElementById('zoom-fit').click(); parseFloat(document.getElementById('map-radius').getAttribute('r'))");
     assert!((r2.as_f64().unwrap() - r0).abs() < 1e-6, "fit: {r0} -> {r2}");
 
+    // Two photos at once: located one after the other, each listed with its answer; the Lund
+    // street photo carries EXIF GPS, so its error against it is shown (thousands of km: the
+    // index holds San Francisco and Tokyo, and the page says so rather than hiding it).
+    let lund = std::fs::canonicalize(shared("lund-exif/01.jpg")).unwrap();
+    b.choose_files(&[&lund, &photo]);
+    b.wait_for(
+        "window.vprState.batch.length === 4 && window.vprState.batch.every(e => e.phase === 'done' || e.phase === 'error')",
+        "window.vprState.batch.map(e => e.phase).join(',')",
+        Duration::from_secs(180),
+    );
+    let batch = b.eval("JSON.stringify([...document.querySelectorAll('#batch li')].map(li => [li.dataset.phase, li.textContent]))");
+    let batch: Value = serde_json::from_str(batch.as_str().unwrap()).unwrap();
+    let phases: Vec<&str> = batch.as_array().unwrap().iter().map(|e| e[0].as_str().unwrap()).collect();
+    assert_eq!(phases, ["error", "done", "done", "done"], "{batch}");
+    assert!(batch[2][1].as_str().unwrap().contains("01.jpg") && batch[2][1].as_str().unwrap().contains("km off"), "{batch}");
+    assert!(batch[3][1].as_str().unwrap().contains(&format!("#1 {TOKYO_DB_ID}")), "{batch}");
+    // Choosing the Lund photo in the list shows its answer again, with its GPS error.
+    let err = b.eval("document.querySelectorAll('#batch li')[2].click(); document.getElementById('est-error').textContent");
+    assert!(err.as_str().unwrap().starts_with("estimate ") && err.as_str().unwrap().contains(" km off"), "{err}");
+    assert!(b.eval("!document.getElementById('est-gps').hidden").as_bool().unwrap());
+
     let shot = b.call("Page.captureScreenshot", json!({ "format": "png" }));
     use base64::Engine as _;
     let png = base64::engine::general_purpose::STANDARD.decode(shot["data"].as_str().unwrap()).unwrap();
@@ -290,4 +342,197 @@ fn the_page_locates_a_photo_and_draws_the_estimate() {
     eprintln!("screenshot: {}", out.display());
     b.session = None;
     b.call("Browser.close", json!({}));
+}
+
+/// A tile server on a free loopback port: every GET gets one 256 x 256 PNG; counts requests.
+fn tile_server() -> (std::net::SocketAddr, std::sync::Arc<std::sync::atomic::AtomicUsize>) {
+    use std::io::{Read, Write};
+    let listener = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+    let addr = listener.local_addr().unwrap();
+    let hits = std::sync::Arc::new(std::sync::atomic::AtomicUsize::new(0));
+    let mut png = Vec::new();
+    let tile = image::RgbImage::from_fn(256, 256, |x, y| if (x / 32 + y / 32) % 2 == 0 { image::Rgb([226, 232, 240]) } else { image::Rgb([203, 213, 225]) });
+    tile.write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png).unwrap();
+    let h = hits.clone();
+    std::thread::spawn(move || {
+        for stream in listener.incoming().map_while(Result::ok) {
+            let (png, h) = (png.clone(), h.clone());
+            std::thread::spawn(move || {
+                let mut s = stream;
+                let mut buf = [0u8; 4096];
+                let Ok(n) = s.read(&mut buf) else { return };
+                if !buf[..n].starts_with(b"GET /") {
+                    return;
+                }
+                h.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                let head = format!("HTTP/1.1 200 OK\r\ncontent-type: image/png\r\ncontent-length: {}\r\nconnection: close\r\n\r\n", png.len());
+                let _ = s.write_all(head.as_bytes()).and_then(|_| s.write_all(&png));
+            });
+        }
+    });
+    (addr, hits)
+}
+
+/// An index of 259,040 entries at the Daejeon520 positions: a 16-D model trained on sf-toy (real
+/// weights), one synthetic unit descriptor per entry, `vpr index build --descriptors`.
+fn city_index(root: &std::path::Path) -> PathBuf {
+    let model = root.join("city.vprm");
+    let o = common::vpr()
+        .args(["train", "--pipeline", "effnet-lite0/s16/top1000/pca16 | spoc | none", "--out"])
+        .arg(&model)
+        .arg(shared("sf-toy/database"))
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", common::text(&o));
+    let panos = std::fs::read_to_string(shared("ground-truth-only/daejeon520/database.csv")).unwrap();
+    let (mut list, mut csv) = (String::new(), String::from("path,lat,lon,heading\n"));
+    let mut n = 0usize;
+    for line in panos.lines() {
+        let f: Vec<&str> = line.split(',').collect();
+        let (Some(id), Some(lat), Some(lon)) = (f.first(), f.get(1), f.get(2)) else { continue };
+        if lat.parse::<f64>().is_err() {
+            continue;
+        }
+        for yaw in 0..8 {
+            let path = format!("daejeon/{id}_{}.jpg", yaw * 45);
+            list.push_str(&path);
+            list.push('\n');
+            csv.push_str(&format!("{path},{lat},{lon},{}\n", yaw * 45));
+            n += 1;
+        }
+    }
+    assert_eq!(n, 259_040, "Daejeon520 has 32,380 panoramas");
+    // Unit vectors from a fixed xorshift stream: the map needs positions, not descriptors.
+    let d = 16;
+    let mut state = 0x9e37_79b9_7f4a_7c15u64;
+    let mut data = Vec::with_capacity(n * d);
+    for _ in 0..n {
+        let row: Vec<f32> = (0..d)
+            .map(|_| {
+                state ^= state << 13;
+                state ^= state >> 7;
+                state ^= state << 17;
+                (state >> 40) as f32 / (1u64 << 24) as f32 - 0.5
+            })
+            .collect();
+        let norm = row.iter().map(|v| v * v).sum::<f32>().sqrt();
+        data.extend(row.iter().map(|v| v / norm));
+    }
+    let npy = root.join("city.npy");
+    vpr_data::npy::write(&npy, &[n, d], &data).unwrap();
+    std::fs::write(npy.with_extension("txt"), list).unwrap();
+    std::fs::write(root.join("positions.csv"), csv).unwrap();
+    let index = root.join("index");
+    let o = common::vpr()
+        .args(["index", "build", "--model"])
+        .arg(&model)
+        .arg("--descriptors")
+        .arg(&npy)
+        .arg("--positions")
+        .arg(root.join("positions.csv"))
+        .args(["--commit-every", "100000", "--out"])
+        .arg(&index)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", common::text(&o));
+    index
+}
+
+#[test]
+fn the_map_holds_a_city_of_259040_images() {
+    let Some(bin) = chromium_or_skip() else { return };
+    let _turn = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let dir = tempfile::tempdir().unwrap();
+    let t = Instant::now();
+    let index = city_index(dir.path());
+    eprintln!("city index of 259,040 entries built in {:.1} s", t.elapsed().as_secs_f64());
+    let (tiles, tile_hits) = tile_server();
+    let tile_url = format!("http://{tiles}/{{z}}/{{x}}/{{y}}.png");
+    let srv = common::server::Server::start_with(&index, &["--tiles", &tile_url]);
+
+    // The API: the map summary, and every entry counted once in a box around the city.
+    let summary = vpr_server::client::blocking_request(srv.addr, "GET", "/v1/map", &[], Vec::new()).unwrap().json().unwrap();
+    assert_eq!(summary["count"], 259_040);
+    assert_eq!(summary["with_position"], 259_040);
+    assert_eq!(summary["tiles"], tile_url.as_str());
+    let b: Vec<f64> = summary["bounds"].as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect();
+    let q = format!("/v1/map/points?bbox={},{},{},{}&cell=50", b[0] - 1.0, b[1] - 1.0, b[2] + 1.0, b[3] + 1.0);
+    let binned = vpr_server::client::blocking_request(srv.addr, "GET", &q, &[], Vec::new()).unwrap().json().unwrap();
+    let counted: f64 = binned["clusters"].as_array().unwrap().chunks(3).map(|c| c[2].as_f64().unwrap()).sum::<f64>()
+        + binned["points"].as_array().unwrap().len() as f64 / 3.0;
+    assert_eq!(counted, 259_040.0, "each entry in exactly one cell");
+    let page = vpr_server::client::blocking_request(srv.addr, "GET", "/", &[], Vec::new()).unwrap();
+    let csp = page.header("content-security-policy").unwrap_or_default();
+    assert!(csp.contains(&format!("img-src 'self' data: blob: http://{tiles};")), "{csp}");
+
+    let mut br = Browser::launch(&bin);
+    br.open(srv.addr, 1280, 900);
+    assert_eq!(br.eval("document.getElementById('dbinfo').textContent"), "259040 database images, 259040 with GPS");
+    let first = br.eval("window.vprState.map.firstDrawMs").as_f64().unwrap();
+    let page_first = br.eval("window.vprState.map.pageDrawMs").as_f64().unwrap();
+    let drawn = br.eval("window.vprState.map.clusters + window.vprState.map.points").as_f64().unwrap();
+    assert!(drawn > 1000.0, "the city is drawn: {drawn} cells");
+    // Pans (arrow keys; three screens to the right, so the layer must be refetched) and zooms
+    // (each '+' changes the cell size 1.5x), each measured until drawn with fresh cells.
+    let step = "(k => { const m = window.vprState.map; m.settled = false; document.getElementById('map').dispatchEvent(new KeyboardEvent('keydown', { key: k, bubbles: true })); })";
+    let mut settle = Vec::new();
+    let mut act = |br: &mut Browser, key: &str| {
+        br.eval(&format!("{step}('{key}')"));
+        br.wait_for("window.vprState.map.settled", "window.vprState.map.layers", Duration::from_secs(20));
+        let ms = br.eval("window.vprState.map.settleMs[window.vprState.map.settleMs.length - 1]").as_f64().unwrap();
+        settle.push((key.to_string(), ms));
+    };
+    for _ in 0..3 {
+        act(&mut br, "+");
+    }
+    for _ in 0..25 {
+        act(&mut br, "ArrowRight");
+    }
+    for _ in 0..12 {
+        act(&mut br, "+");
+    }
+    for _ in 0..4 {
+        act(&mut br, "ArrowDown");
+    }
+    let layers = br.eval("window.vprState.map.layers").as_f64().unwrap();
+    let state = br.eval("JSON.stringify(window.vprState.map)");
+    let worst = settle.iter().map(|s| s.1).fold(0.0, f64::max);
+    let mut sorted: Vec<f64> = settle.iter().map(|s| s.1).collect();
+    sorted.sort_by(f64::total_cmp);
+    eprintln!(
+        "city map: first draw {first:.0} ms ({page_first:.0} ms after navigation start); {} pans/zooms: median {:.1} ms, worst {worst:.1} ms; {layers} layers fetched; {state}",
+        settle.len(),
+        sorted[sorted.len() / 2]
+    );
+    assert!(first < 200.0, "first draw of the city took {first:.0} ms");
+    assert!(worst < 200.0, "a pan or zoom took {worst:.0} ms: {settle:?}");
+    assert!(layers >= 10.0, "zooms and long pans fetch fresh cells: {layers}");
+    // Deep in, at the first panorama: its 8 views on their own, named on hover.
+    let first_pano = std::fs::read_to_string(shared("ground-truth-only/daejeon520/database.csv")).unwrap();
+    let f: Vec<&str> = first_pano.lines().next().unwrap().split(',').collect();
+    let (lat, lon): (f64, f64) = (f[1].parse().unwrap(), f[2].parse().unwrap());
+    let p = &summary["plane"];
+    let x = (lon - p["lon0"].as_f64().unwrap()) * p["cos0"].as_f64().unwrap() * 111_320.0;
+    let y = (lat - p["lat0"].as_f64().unwrap()) * 110_574.0;
+    br.eval(&format!("view.cx = {x}; view.cy = {y}; view.scale = 20; draw(); 0"));
+    br.wait_for("window.vprState.map.settled", "window.vprState.map.layers", Duration::from_secs(20));
+    assert!(br.eval("window.vprState.map.ids && window.vprState.map.points >= 8").as_bool().unwrap(), "{}", br.eval("JSON.stringify(window.vprState.map)"));
+    let tip = br.eval(
+        "(() => { const r = document.getElementById('map').getBoundingClientRect();
+           document.getElementById('map').dispatchEvent(new PointerEvent('pointermove', { clientX: r.left + r.width / 2, clientY: r.top + r.height / 2, bubbles: true }));
+           return document.getElementById('map-tip').textContent; })()",
+    );
+    assert!(tip.as_str().unwrap().contains(&format!("daejeon/{}_0.jpg", f[0])), "{tip}");
+    // The tile layer: requested from the configured server only, drawn under the points.
+    let loaded = br.eval("window.vprState.map.tiles.loaded").as_f64().unwrap();
+    assert!(loaded > 0.0 && tile_hits.load(std::sync::atomic::Ordering::Relaxed) > 0, "{state}");
+    // The whole city again, for the eye: target/tmp/serve-city.png.
+    br.eval("fit(); draw(); 0");
+    br.wait_for("window.vprState.map.settled", "window.vprState.map.layers", Duration::from_secs(20));
+    let shot = br.call("Page.captureScreenshot", json!({ "format": "png" }));
+    use base64::Engine as _;
+    let png = base64::engine::general_purpose::STANDARD.decode(shot["data"].as_str().unwrap()).unwrap();
+    std::fs::write(PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("serve-city.png"), &png).unwrap();
+    br.session = None;
+    br.call("Browser.close", json!({}));
 }

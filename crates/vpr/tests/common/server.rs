@@ -80,10 +80,15 @@ impl Server {
     /// Starts `vpr serve --index INDEX --addr 127.0.0.1:0 EXTRA...` and waits for its
     /// "listening on" line.
     pub fn start(extra: &[&str]) -> Server {
+        Server::start_with(index(), extra)
+    }
+
+    /// Starts `vpr serve` on another index.
+    pub fn start_with(index: &Path, extra: &[&str]) -> Server {
         let mut child = vpr()
             .arg("serve")
             .arg("--index")
-            .arg(index())
+            .arg(index)
             .args(["--addr", "127.0.0.1:0"])
             .args(extra)
             .stdin(Stdio::null())
