@@ -514,7 +514,31 @@ pub struct IndexReader {
 
 impl IndexReader {
     /// Reads `meta.json` and opens (maps and checksums) every committed segment.
+    ///
+    /// A writer that merges segments deletes the merged files right after committing the
+    /// `meta.json` that no longer names them, so a reader that read the previous `meta.json` may
+    /// find one of its files gone. That is not damage: a newer snapshot exists, so the reader
+    /// reads `meta.json` again (a few times at most; a file missing while `meta.json` stays the
+    /// same is an error, named). Once open, a reader keeps its maps whatever the writer deletes.
     pub fn open(dir: &Path) -> Result<IndexReader> {
+        let mut tries = 0;
+        loop {
+            let before = std::fs::read(dir.join(META_FILE)).ok();
+            match Self::open_snapshot(dir) {
+                Ok(r) => return Ok(r),
+                Err(e) => {
+                    let missing = e.chain().any(|c| c.downcast_ref::<std::io::Error>().is_some_and(|io| io.kind() == std::io::ErrorKind::NotFound));
+                    let moved_on = before.is_some() && std::fs::read(dir.join(META_FILE)).ok() != before;
+                    tries += 1;
+                    if !(missing && moved_on) || tries >= 16 {
+                        return Err(e);
+                    }
+                }
+            }
+        }
+    }
+
+    fn open_snapshot(dir: &Path) -> Result<IndexReader> {
         let meta = read_meta(dir)?;
         let vkind = meta.storage.kind();
         let mut segments = Vec::new();

@@ -175,6 +175,51 @@ fn an_index_built_from_described_rows_answers_like_one_built_from_images() {
     assert!(!text(&o).contains("panicked"));
 }
 
+/// The disk fills up during `vpr index build`: the write that does not fit fails with an error
+/// naming the file, what was committed stays readable, and a rerun with room resumes and holds
+/// every image once. (Simulated with a file-size limit, `ulimit -f` with SIGXFSZ ignored, so a
+/// write past it fails with EFBIG as a full disk fails with ENOSPC: both are the same failed
+/// write to vpr, and the limit needs no privileges. Two cases: a segment file that does not
+/// fit, and later a `meta.json` commit that does not.)
+#[test]
+fn a_full_disk_during_a_build_is_a_clear_error_and_the_build_resumes() {
+    let d = tempfile::tempdir().unwrap();
+    let model = d.path().join("gp.vprm");
+    train(&shared("gardens-point-mini/ref"), "effnet-lite0/s16/top500/pca40 | vlad(k=16) | none", &model);
+    let index = d.path().join("idx");
+    let refs = shared("gardens-point-mini/ref");
+    let first4: Vec<String> = (0..4).map(|i| s(&refs.join(format!("{i}.jpg"))).to_string()).collect();
+    let mut args = vec!["index", "build", "--model", s(&model), "--out", s(&index), "--commit-every", "1", "--images"];
+    args.extend(first4.iter().map(String::as_str));
+    let o = vpr(&args);
+    assert!(o.status.success(), "{}", text(&o));
+    let images = |idx: &Path| -> u64 {
+        let o = vpr(&["index", "info", "--index", s(idx), "--json"]);
+        assert!(o.status.success(), "the index stays readable: {}", text(&o));
+        serde_json::from_slice::<serde_json::Value>(&o.stdout).unwrap()["images"].as_u64().unwrap()
+    };
+    let bin = env!("CARGO_BIN_EXE_vpr");
+    // (limit in KiB, the file whose write fails, images committed before it)
+    for (kib, file, kept) in [(2, ".vec", 4), (3, "meta.json", 8)] {
+        let cmd = format!("trap '' XFSZ; ulimit -f {kib}; exec '{bin}' index build --model '{}' --images '{}' --out '{}' --commit-every 1", s(&model), s(&refs), s(&index));
+        let o = Command::new("bash").args(["-c", &cmd]).output().unwrap();
+        assert!(!o.status.success(), "{}", text(&o));
+        let err = text(&o);
+        assert!(err.contains("error:") && err.contains(file) && err.contains("os error 27"), "names the file that did not fit: {err}");
+        assert!(!err.contains("panicked"), "{err}");
+        assert_eq!(images(&index), kept, "{err}");
+    }
+    let o = vpr(&["index", "build", "--model", s(&model), "--images", s(&refs), "--out", s(&index), "--commit-every", "1"]);
+    assert!(o.status.success() && text(&o).contains("10 images (2 added, 8 already there, 0 failed)"), "{}", text(&o));
+    // Every image once: each database image finds itself first.
+    let json = d.path().join("q.json");
+    let o = vpr(&["query", "--index", s(&index), s(&refs), "--top", "1", "--json", s(&json)]);
+    assert!(o.status.success(), "{}", text(&o));
+    let res: Vec<serde_json::Value> = serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
+    let found: HashSet<String> = res.iter().map(|r| r["matches"][0]["id"].as_str().unwrap().to_string()).collect();
+    assert_eq!(found.len(), 10, "{found:?}");
+}
+
 /// An index built with `--rerank` keeps every image's XFeat features (reported by `index info`)
 /// and re-ranks queries with them by default; `--no-rerank` gives the first-stage order; an index
 /// without stored features refuses `--rerank` with a clear error.

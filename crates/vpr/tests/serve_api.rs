@@ -360,3 +360,45 @@ fn overload_and_timeouts_are_answered_not_queued_forever() {
     assert!(m.contains("code=\"overloaded\""), "{m}");
     assert!(m.contains("code=\"timeout\""), "{m}");
 }
+
+/// SIGTERM drains: a request whose upload is half sent when the signal arrives is still read,
+/// located and answered in full; new connections are no longer accepted; then the process exits
+/// cleanly (status 0), saying it stopped.
+#[test]
+fn sigterm_answers_the_request_in_flight_then_exits() {
+    let mut srv = Server::start(&[]);
+    let addr = srv.addr;
+    let photo = common::server::tokyo_query_jpeg(800);
+    let mut conn = TcpStream::connect(addr).unwrap();
+    conn.set_read_timeout(Some(Duration::from_secs(60))).unwrap();
+    let head = format!("POST /v1/locate?top=3 HTTP/1.1\r\nHost: x\r\nContent-Type: image/jpeg\r\nContent-Length: {}\r\nConnection: close\r\n\r\n", photo.len());
+    conn.write_all(head.as_bytes()).unwrap();
+    let half = photo.len() / 2;
+    conn.write_all(&photo[..half]).unwrap();
+    std::thread::sleep(Duration::from_millis(300));
+    srv.terminate();
+    std::thread::sleep(Duration::from_millis(500));
+    assert!(srv.alive(), "the server waits for the request in flight");
+    // While it drains, it takes no new connections (or closes them unanswered).
+    let refused = match TcpStream::connect_timeout(&addr, Duration::from_secs(2)) {
+        Err(_) => true,
+        Ok(mut c) => {
+            c.set_read_timeout(Some(Duration::from_secs(2))).unwrap();
+            let _ = c.write_all(b"GET /healthz HTTP/1.1\r\nHost: x\r\n\r\n");
+            let mut buf = [0u8; 64];
+            !matches!(c.read(&mut buf), Ok(n) if n > 0)
+        }
+    };
+    assert!(refused, "a new connection is not served after SIGTERM");
+    conn.write_all(&photo[half..]).unwrap();
+    let mut answer = Vec::new();
+    conn.read_to_end(&mut answer).unwrap();
+    let answer = String::from_utf8_lossy(&answer).into_owned();
+    assert_eq!(status_of(&answer), 200, "{answer}");
+    let body = &answer[answer.find("\r\n\r\n").unwrap() + 4..];
+    let v: serde_json::Value = serde_json::from_str(body).unwrap_or_else(|e| panic!("{e}: {body}"));
+    assert_eq!(v["matches"][0]["id"], TOKYO_DB_ID, "{v}");
+    let st = srv.wait_exit(Duration::from_secs(20)).expect("exits once the request is answered");
+    assert!(st.success(), "exit status {st:?}");
+    assert!(srv.log.lock().unwrap().contains("vpr serve: stopped"), "{}", srv.log.lock().unwrap());
+}
