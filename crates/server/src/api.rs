@@ -56,6 +56,10 @@ pub struct Config {
     /// `{z}`, `{x}`, `{y}` (e.g. `https://tile.example.org/{z}/{x}/{y}.png`). Off by default:
     /// the page then draws the database alone and asks no other server for anything.
     pub tile_url: Option<String>,
+    /// When set, every route but the page itself and `/healthz` needs this key: as
+    /// `Authorization: Bearer KEY`, `X-Api-Key: KEY`, or the page's cookie `vpr_api_key=KEY`
+    /// (which the page sets when the user types the key in; images load with it).
+    pub api_key: Option<String>,
 }
 
 /// Checks a tile URL template: http(s), a host, and `{z}`, `{x}`, `{y}` in it.
@@ -98,7 +102,20 @@ impl Default for Config {
             thumb_side: 256,
             thumb_cache_bytes: 32 << 20,
             tile_url: None,
+            api_key: None,
         }
     }
 }
 
+
+/// Checks an API key: long enough to resist guessing, and plain characters (it travels in a
+/// header and a cookie).
+pub fn check_api_key(k: &str) -> Result<(), String> {
+    if k.len() < 16 {
+        return Err(format!("an API key needs at least 16 characters, this one has {}", k.len()));
+    }
+    if !k.bytes().all(|b| b.is_ascii_graphic() && b != b';' && b != b',' && b != b'"' && b != b'\\') {
+        return Err("an API key may hold printable ASCII only, without ; , \" or \\ (it travels in a header and a cookie)".into());
+    }
+    Ok(())
+}

@@ -123,6 +123,37 @@ fn request_id(req: &Request) -> String {
     format!("{prefix}-{:x}", REQUEST_COUNTER.fetch_add(1, std::sync::atomic::Ordering::Relaxed))
 }
 
+/// Routes open without the API key: the page (it asks for the key) and the health check
+/// (orchestrators probe it without secrets; it reveals counts, no data).
+const OPEN_ROUTES: [&str; 3] = ["/", "/index.html", "/healthz"];
+
+/// The API key check, when the service has one: a bearer token, an `X-Api-Key` header or the
+/// page's cookie, compared in constant time.
+fn authorised(app: &App, route: &str, req: &Request) -> Result<(), ApiError> {
+    let Some(key) = app.cfg.api_key.as_deref() else { return Ok(()) };
+    if OPEN_ROUTES.contains(&route) {
+        return Ok(());
+    }
+    let h = req.headers();
+    let text = |name: header::HeaderName| h.get_all(name).into_iter().filter_map(|v| v.to_str().ok()).map(str::to_string).collect::<Vec<_>>();
+    let mut given: Vec<String> = Vec::new();
+    given.extend(text(header::AUTHORIZATION).iter().filter_map(|v| v.strip_prefix("Bearer ").map(|t| t.trim().to_string())));
+    given.extend(text(header::HeaderName::from_static("x-api-key")).into_iter().map(|v| v.trim().to_string()));
+    for c in text(header::COOKIE) {
+        given.extend(c.split(';').filter_map(|kv| kv.trim().strip_prefix("vpr_api_key=").map(str::to_string)));
+    }
+    if given.iter().any(|g| same(g.as_bytes(), key.as_bytes())) {
+        return Ok(());
+    }
+    let what = if given.is_empty() { "no API key given" } else { "wrong API key" };
+    Err(ApiError::new(ErrorCode::Unauthorized, format!("{what}: this service needs one (Authorization: Bearer KEY, or X-Api-Key: KEY)")))
+}
+
+/// Equality whose time does not depend on where the bytes differ.
+fn same(a: &[u8], b: &[u8]) -> bool {
+    a.len() == b.len() && a.iter().zip(b).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0
+}
+
 /// Counts every answer by route template, status and error code, times it, gives it a request
 /// id (the `x-request-id` header of the answer, and every log line about it) and the security
 /// headers.
@@ -134,7 +165,10 @@ async fn track(State(app): State<Arc<App>>, req: Request, next: Next) -> Respons
     let method = req.method().as_str().to_string();
     let id = request_id(&req);
     let t = Instant::now();
-    let mut resp = next.run(req).await;
+    let mut resp = match authorised(&app, &route, &req) {
+        Ok(()) => next.run(req).await,
+        Err(e) => e.into_response(),
+    };
     let kind = resp.extensions().get::<ErrorCode>().map(|k| k.code());
     let status = resp.status().as_u16();
     let secs = t.elapsed().as_secs_f64();

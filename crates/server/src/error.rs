@@ -24,6 +24,8 @@ pub enum ErrorCode {
     Timeout,
     /// The upload stopped arriving before the timeout (408).
     UploadTimeout,
+    /// The service requires an API key and the request carries none, or a wrong one (401).
+    Unauthorized,
     /// A failure inside the server: not the client's fault (500).
     Internal,
 }
@@ -37,6 +39,7 @@ impl ErrorCode {
             ErrorCode::NotFound => StatusCode::NOT_FOUND,
             ErrorCode::Overloaded | ErrorCode::Timeout => StatusCode::SERVICE_UNAVAILABLE,
             ErrorCode::UploadTimeout => StatusCode::REQUEST_TIMEOUT,
+            ErrorCode::Unauthorized => StatusCode::UNAUTHORIZED,
             ErrorCode::Internal => StatusCode::INTERNAL_SERVER_ERROR,
         }
     }
@@ -52,6 +55,7 @@ impl ErrorCode {
             ErrorCode::Overloaded => "overloaded",
             ErrorCode::Timeout => "timeout",
             ErrorCode::UploadTimeout => "upload_timeout",
+            ErrorCode::Unauthorized => "unauthorized",
             ErrorCode::Internal => "internal",
         }
     }
@@ -90,6 +94,9 @@ impl IntoResponse for ApiError {
         })
         .unwrap_or_else(|_| b"{\"error\":{\"code\":\"internal\"}}".to_vec());
         let mut resp = (status, [(header::CONTENT_TYPE, "application/json")], body).into_response();
+        if self.kind == ErrorCode::Unauthorized {
+            resp.headers_mut().insert(header::WWW_AUTHENTICATE, HeaderValue::from_static("Bearer realm=\"vpr\""));
+        }
         if self.kind == ErrorCode::Overloaded {
             // Tell well-behaved clients when to come back instead of hammering a full queue.
             resp.headers_mut().insert(header::RETRY_AFTER, HeaderValue::from_static("1"));

@@ -32,7 +32,7 @@ mod pages;
 pub mod thumbs;
 mod upload;
 
-pub use api::{check_tile_url, Config, LocateService, Outcome};
+pub use api::{check_api_key, check_tile_url, Config, LocateService, Outcome};
 pub use app::{router, serve};
 pub use images::encode_id;
 pub use vpr_core::{Estimate, Match, Place};

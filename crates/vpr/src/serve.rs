@@ -32,10 +32,22 @@ struct RunArgs {
     /// Index directory (`vpr index build`).
     #[arg(long, required = true)]
     index: Option<PathBuf>,
-    /// Address to listen on. Loopback by default: the service has no authentication, so exposing
-    /// it (e.g. 0.0.0.0:8080) is a deliberate choice.
+    /// Address to listen on. Loopback by default; any other address (e.g. 0.0.0.0:8080) also
+    /// needs --allow-remote.
     #[arg(long, default_value = "127.0.0.1:8080")]
     addr: SocketAddr,
+    /// Allow listening on an address other machines can reach (with --addr). Give an API key
+    /// too, unless something in front of the service authenticates.
+    #[arg(long)]
+    allow_remote: bool,
+    /// Require this API key on every route but the page and /healthz (clients send
+    /// `Authorization: Bearer KEY` or `X-Api-Key: KEY`; the page asks for it once). Prefer the
+    /// environment or --api-key-file: a command line is visible to other users of the machine.
+    #[arg(long, env = "VPR_API_KEY", hide_env_values = true, value_name = "KEY", conflicts_with = "api_key_file")]
+    api_key: Option<String>,
+    /// Read the API key from this file (its first line).
+    #[arg(long, value_name = "FILE")]
+    api_key_file: Option<PathBuf>,
     /// Queries processed at once (each holds one network session).
     #[arg(long, default_value_t = 1)]
     workers: usize,
@@ -163,6 +175,20 @@ fn serve(home: &Path, a: RunArgs) -> Result<()> {
     if let Some(t) = &a.tiles {
         vpr_server::check_tile_url(t).map_err(|e| anyhow::anyhow!("--tiles: {e}"))?;
     }
+    if !a.addr.ip().is_loopback() && !a.allow_remote {
+        bail!("--addr {}: not a loopback address, so other machines could reach the service; add --allow-remote to mean it (and --api-key-file, unless something in front authenticates)", a.addr);
+    }
+    let api_key = match (&a.api_key, &a.api_key_file) {
+        (Some(k), _) => Some(k.trim().to_string()),
+        (None, Some(f)) => {
+            let text = std::fs::read_to_string(f).with_context(|| format!("--api-key-file {}: cannot read", f.display()))?;
+            Some(text.lines().next().unwrap_or("").trim().to_string())
+        }
+        (None, None) => None,
+    };
+    if let Some(k) = &api_key {
+        vpr_server::check_api_key(k).map_err(|e| anyhow::anyhow!("API key: {e}"))?;
+    }
     let cores = std::thread::available_parallelism().map_or(2, |n| n.get());
     let threads = a.threads.unwrap_or((cores / a.workers).max(1));
     let limits = vpr_data::ImageLimits { max_side: a.max_side, max_pixels: a.max_megapixels.saturating_mul(1_000_000) };
@@ -188,6 +214,7 @@ fn serve(home: &Path, a: RunArgs) -> Result<()> {
         request_timeout: Duration::from_secs_f64(a.timeout_s),
         default_top: a.rank.top.min(100),
         tile_url: a.tiles.clone(),
+        api_key: api_key.clone(),
         ..Default::default()
     };
     let router = vpr_server::router(svc, cfg);
@@ -197,11 +224,12 @@ fn serve(home: &Path, a: RunArgs) -> Result<()> {
     rt.block_on(async move {
         let listener = tokio::net::TcpListener::bind(a.addr).await.with_context(|| format!("cannot listen on {}", a.addr))?;
         let local = listener.local_addr()?;
-        if !local.ip().is_loopback() {
-            tracing::warn!("vpr serve: listening on {local}, not loopback: anyone who can reach it can query it");
+        if !local.ip().is_loopback() && api_key.is_none() {
+            tracing::warn!("vpr serve: listening on {local}, not loopback, without an API key: anyone who can reach it can query it");
         }
         // Tests and scripts read this line to learn the port (with --addr 127.0.0.1:0).
-        tracing::info!("vpr serve: listening on http://{local} ({n} images, index opened in {:.1} s)", t.elapsed().as_secs_f64());
+        let keyed = if api_key.is_some() { "; API key required" } else { "" };
+        tracing::info!("vpr serve: listening on http://{local} ({n} images, index opened in {:.1} s{keyed})", t.elapsed().as_secs_f64());
         vpr_server::serve(listener, router, shutdown_signal()).await.context("server failed")?;
         tracing::info!("vpr serve: stopped");
         Ok::<_, anyhow::Error>(())

@@ -402,3 +402,52 @@ fn sigterm_answers_the_request_in_flight_then_exits() {
     assert!(st.success(), "exit status {st:?}");
     assert!(srv.log.lock().unwrap().contains("vpr serve: stopped"), "{}", srv.log.lock().unwrap());
 }
+
+/// With an API key, every route but the page and /healthz needs it (bearer token, X-Api-Key or
+/// the page's cookie), a missing or wrong key is a 401 that says which; CORS stays closed (no
+/// cross-origin grant, with or without a key); and a non-loopback address or a weak key is
+/// refused at start.
+#[test]
+fn an_api_key_guards_every_route_but_the_page_and_health() {
+    let dir = tempfile::tempdir().unwrap();
+    let key = "k3y-for-the-test-0123456789";
+    let key_file = dir.path().join("key.txt");
+    std::fs::write(&key_file, format!("{key}\n")).unwrap();
+    let srv = Server::start(&["--api-key-file", key_file.to_str().unwrap()]);
+    let addr = srv.addr;
+    let with = |path: &str, h: &[(&str, &str)]| blocking_request(addr, "GET", path, h, Vec::new()).unwrap();
+    let bearer = format!("Bearer {key}");
+    let cookie = format!("theme=dark; vpr_api_key={key}");
+    for path in ["/v1/map", "/v1/items", "/v1/map/points?bbox=-1,-1,1,1&cell=1", "/v1/images/tokyo_db.png/thumbnail", "/metrics", "/no/such/route"] {
+        let a = with(path, &[]);
+        assert_eq!((a.status, error_code(&a).as_str()), (401, "unauthorized"), "{path}: {}", a.text());
+        assert!(a.text().contains("no API key given") && a.header("www-authenticate").is_some(), "{path}: {}", a.text());
+        let wrong = with(path, &[("x-api-key", "not-the-key-at-all-000")]);
+        assert!(wrong.status == 401 && wrong.text().contains("wrong API key"), "{path}: {}", wrong.text());
+        for h in [("authorization", bearer.as_str()), ("x-api-key", key), ("cookie", cookie.as_str())] {
+            let ok = with(path, &[h]);
+            assert_ne!(ok.status, 401, "{path} with {}: {}", h.0, ok.text());
+        }
+    }
+    assert_eq!(with("/", &[]).status, 200, "the page opens (it asks for the key)");
+    assert_eq!(with("/healthz", &[]).status, 200, "health checks need no secret");
+    // A locate without the key is refused before its upload is read.
+    let photo = common::server::tokyo_query_jpeg(400);
+    let a = post(addr, "/v1/locate", "image/jpeg", photo.clone());
+    assert_eq!(a.status, 401, "{}", a.text());
+    let a = blocking_request(addr, "POST", "/v1/locate", &[("content-type", "image/jpeg"), ("authorization", &bearer)], photo).unwrap();
+    assert_eq!(a.status, 200, "{}", a.text());
+    // CORS: no grant to another origin, preflight or not.
+    let evil = [("origin", "https://evil.example"), ("x-api-key", key)];
+    assert!(with("/v1/map", &evil).header("access-control-allow-origin").is_none());
+    let pre = blocking_request(addr, "OPTIONS", "/v1/locate", &[("origin", "https://evil.example"), ("access-control-request-method", "POST")], Vec::new()).unwrap();
+    assert!(pre.header("access-control-allow-origin").is_none() && pre.status >= 400, "{} {:?}", pre.status, pre.text());
+    drop(srv);
+
+    // Refused at start: another machine's reach without --allow-remote; a short key.
+    let index = common::server::index();
+    let o = common::vpr().args(["serve", "--index"]).arg(index).args(["--addr", "0.0.0.0:0"]).output().unwrap();
+    assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("--allow-remote"), "{}", String::from_utf8_lossy(&o.stderr));
+    let o = common::vpr().args(["serve", "--index"]).arg(index).args(["--addr", "0.0.0.0:0", "--allow-remote"]).env("VPR_API_KEY", "short").output().unwrap();
+    assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("at least 16 characters"), "{}", String::from_utf8_lossy(&o.stderr));
+}

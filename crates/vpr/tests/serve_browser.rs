@@ -536,3 +536,29 @@ fn the_map_holds_a_city_of_259040_images() {
     br.session = None;
     br.call("Browser.close", json!({}));
 }
+
+/// A service with an API key: the page asks for it, keeps it as a cookie, and then works.
+#[test]
+fn the_page_asks_for_the_api_key_once() {
+    let Some(bin) = chromium_or_skip() else { return };
+    let _turn = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let key = "page-test-key-0123456789abc";
+    let srv = common::server::Server::start_with(common::server::index(), &["--api-key", key]);
+    let mut b = Browser::launch(&bin);
+    let target = b.call("Target.createTarget", json!({ "url": "about:blank" }));
+    let attached = b.call("Target.attachToTarget", json!({ "targetId": target["targetId"], "flatten": true }));
+    b.session = attached["sessionId"].as_str().map(String::from);
+    b.call("Page.enable", json!({}));
+    b.call("Runtime.enable", json!({}));
+    b.call("Page.navigate", json!({ "url": format!("http://{}/", srv.addr) }));
+    b.wait_for("!!(window.vprState && window.vprState.locked)", "document.readyState", Duration::from_secs(30));
+    assert_eq!(b.eval("document.getElementById('key-form').hidden"), false, "the key is asked for");
+    assert!(b.eval("document.getElementById('dbinfo').textContent").as_str().unwrap().contains("no API key given"));
+    b.eval(&format!("document.getElementById('key').value = '{key}'; document.getElementById('key-form').requestSubmit(); 0"));
+    std::thread::sleep(Duration::from_millis(300));
+    b.wait_for("!!(window.vprState && window.vprState.ready && window.vprState.map.settled)", "document.readyState", Duration::from_secs(30));
+    assert_eq!(b.eval("document.getElementById('dbinfo').textContent"), "18 database images, 1 with GPS");
+    assert_eq!(b.eval("document.getElementById('key-form').hidden"), true);
+    b.session = None;
+    b.call("Browser.close", json!({}));
+}
