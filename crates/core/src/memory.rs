@@ -19,6 +19,14 @@ pub fn peak_resident_bytes() -> Option<u64> {
     Some(kb * 1024)
 }
 
+/// This process's resident memory now (`VmRSS` of `/proc/self/status`), in bytes.
+pub fn resident_bytes() -> Option<u64> {
+    let text = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = text.lines().find(|l| l.starts_with("VmRSS:"))?;
+    let kb: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kb * 1024)
+}
+
 /// A memory budget for one run.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Budget {

@@ -170,6 +170,11 @@ impl HttpMetrics {
         for (name, help, v) in gauges {
             let _ = writeln!(o, "# HELP {name} {help}\n# TYPE {name} gauge\n{name} {v}");
         }
+        // The Prometheus client libraries' standard name, so dashboards and `vpr serve load`
+        // (which samples it over a soak) read it as they read any service's.
+        if let Some(rss) = vpr_core::memory::resident_bytes() {
+            let _ = writeln!(o, "# HELP process_resident_memory_bytes Resident memory size in bytes.\n# TYPE process_resident_memory_bytes gauge\nprocess_resident_memory_bytes {rss}");
+        }
         o
     }
 }
@@ -192,6 +197,8 @@ mod tests {
         assert!(t.contains("vpr_http_request_duration_seconds_count{route=\"/v1/locate\"} 3"), "{t}");
         assert!(t.contains("vpr_http_errors_total{route=\"/v1/locate\",code=\"too_large\"} 1"), "{t}");
         assert!(t.contains("vpr_index_items 17"), "{t}");
+        let rss: f64 = t.lines().find_map(|l| l.strip_prefix("process_resident_memory_bytes ")).unwrap().parse().unwrap();
+        assert!(rss > 1e6, "{t}");
         assert_eq!(m.total_requests(), 3);
     }
 }

@@ -129,6 +129,21 @@ struct LoadArgs {
     /// Also write the report as JSON here.
     #[arg(long)]
     json: Option<PathBuf>,
+    /// Report every this many seconds too: requests, latency p50/p99 and the server's resident
+    /// memory (from its /metrics) — a soak's timeline, printed, in the JSON and in --plot.
+    #[arg(long, value_name = "SECONDS")]
+    interval_s: Option<f64>,
+    /// Draw the timeline into this folder: latency.png/.svg (p50, p99 per interval) and
+    /// memory.png/.svg (the server's resident memory). Needs --interval-s.
+    #[arg(long, value_name = "DIR", requires = "interval_s")]
+    plot: Option<PathBuf>,
+    /// The service's API key, when it needs one (sent as a bearer token).
+    #[arg(long, env = "VPR_API_KEY", hide_env_values = true, value_name = "KEY")]
+    api_key: Option<String>,
+    /// 503 answers (the queue full) are the documented answer to overload, not failures: with
+    /// this flag they do not make the run fail.
+    #[arg(long)]
+    allow_503: bool,
 }
 
 /// The locator behind the HTTP layer.
@@ -271,6 +286,8 @@ fn load(a: LoadArgs) -> Result<()> {
         body: body.into(),
         content_type: content_type.into(),
         top: a.top,
+        interval: a.interval_s.filter(|s| *s > 0.0).map(Duration::from_secs_f64),
+        api_key: a.api_key.clone(),
     };
     tracing::info!("vpr serve load: {} clients for {:.0} s against http://{}", cfg.clients, a.duration_s, a.addr);
     let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
@@ -282,11 +299,68 @@ fn load(a: LoadArgs) -> Result<()> {
     for e in &r.sample_errors {
         println!("  error: {e}");
     }
+    if !r.timeline.is_empty() {
+        println!("  {:>7}  {:>8}  {:>8}  {:>8}  {:>10}", "t (s)", "requests", "p50 ms", "p99 ms", "server RSS");
+        for i in &r.timeline {
+            let rss = i.rss_bytes.map_or("—".to_string(), vpr_core::memory::human_bytes);
+            println!("  {:>7.0}  {:>8}  {:>8.0}  {:>8.0}  {:>10}", i.t_s, i.requests, i.p50_ms, i.p99_ms, rss);
+        }
+        if let Some(g) = r.rss_growth_after_warmup {
+            println!("  server resident memory after warm-up (first tenth): {:+.1} %", 100.0 * g);
+        }
+    }
     if let Some(p) = &a.json {
-        std::fs::write(p, serde_json::to_vec_pretty(&r)?).with_context(|| p.display().to_string())?;
+        vpr_data::write_atomic(p, &serde_json::to_vec_pretty(&r)?).with_context(|| p.display().to_string())?;
     }
-    if r.errors > 0 {
-        bail!("{} of {} requests failed", r.errors, r.requests);
+    if let Some(dir) = &a.plot {
+        plot_timeline(&r, dir)?;
     }
+    let failed = if a.allow_503 { r.errors - r.statuses.get(&503).copied().unwrap_or(0) } else { r.errors };
+    if failed > 0 {
+        bail!("{failed} of {} requests failed", r.requests);
+    }
+    Ok(())
+}
+
+/// latency.png/.svg and memory.png/.svg of a load test's timeline.
+fn plot_timeline(r: &vpr_server::load::LoadReport, dir: &Path) -> Result<()> {
+    use vpr_plot::chart::{nice_ticks, LineChart, Series};
+    std::fs::create_dir_all(dir).with_context(|| dir.display().to_string())?;
+    let t_max = r.timeline.last().map_or(1.0, |i| i.t_s);
+    let line = |label: &str, i: usize, pts: Vec<(f64, f64)>| {
+        let (color, dashed) = vpr_plot::chart::style(i);
+        Series { label: label.into(), color, dashed, points: pts }
+    };
+    let chart = |title: String, y_label: &str, series: Vec<Series>| {
+        let y_max = series.iter().flat_map(|s| s.points.iter().map(|p| p.1)).filter(|v| v.is_finite()).fold(0.0f64, f64::max).max(1e-9) * 1.1;
+        LineChart {
+            title,
+            x_label: "seconds since the start".into(),
+            y_label: y_label.into(),
+            x_range: (0.0, t_max),
+            y_range: (0.0, y_max),
+            x_ticks: nice_ticks(0.0, t_max, 6),
+            y_ticks: nice_ticks(0.0, y_max, 5),
+            y_percent: false,
+            series,
+            markers: r.timeline.len() <= 30,
+        }
+    };
+    let pts = |f: &dyn Fn(&vpr_server::load::Interval) -> f64| r.timeline.iter().map(|i| (i.t_s, f(i))).collect::<Vec<_>>();
+    let latency = chart(
+        format!("{} clients: latency per {:.0} s ({:.1} requests/s)", r.clients, t_max / r.timeline.len() as f64, r.requests_per_s),
+        "ms",
+        vec![line("p50", 0, pts(&|i| i.p50_ms)), line("p99", 1, pts(&|i| i.p99_ms))],
+    );
+    let growth = r.rss_growth_after_warmup.map_or(String::new(), |g| format!(" ({:+.1} % after warm-up)", 100.0 * g));
+    let memory = chart(
+        format!("server resident memory{growth}"),
+        "MB",
+        vec![line("RSS", 0, pts(&|i| i.rss_bytes.map_or(f64::NAN, |b| b as f64 / 1e6)))],
+    );
+    for (name, c) in [("latency", latency), ("memory", memory)] {
+        c.render().save(&dir.join(name)).with_context(|| format!("{}: cannot write the {name} plot", dir.display()))?;
+    }
+    tracing::info!("plots: {}/latency.png, {}/memory.png", dir.display(), dir.display());
     Ok(())
 }

@@ -1,7 +1,10 @@
 //! Load test over loopback: `vpr serve load` runs 32 concurrent clients (one keep-alive connection
 //! each, back-to-back requests) against `vpr serve` on the small real index for 60 s, then stops
 //! by itself; it must report 0 errors. `VPR_LOAD_SECONDS` and `VPR_LOAD_CLIENTS` change the run.
-//! Its report (requests/s, p50/p90/p99) is printed and written to target/tmp/serve-load.json.
+//! Its report (requests/s, p50/p90/p99, and a timeline every 10 s: requests, p50/p99, the
+//! server's resident memory) is printed and written to target/tmp/serve-load.json, the timeline
+//! drawn into target/tmp/serve-load/{latency,memory}.png. The 10-minute soak is the same command
+//! against a release build (`VPR_LOAD_SECONDS=600`).
 
 mod common;
 
@@ -32,6 +35,8 @@ fn thirty_two_clients_for_a_minute_without_errors() {
         .args(["--addr", &srv.addr.to_string(), "--clients", &clients.to_string(), "--duration-s", &seconds.to_string()])
         .arg("--json")
         .arg(&report)
+        .args(["--interval-s", &(seconds / 6.0).max(1.0).to_string(), "--plot"])
+        .arg(tmp.join("serve-load"))
         .output()
         .unwrap();
     let out = format!("{}{}", String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr));
@@ -48,6 +53,16 @@ fn thirty_two_clients_for_a_minute_without_errors() {
     let (p50, p99) = (r["p50_ms"].as_f64().unwrap(), r["p99_ms"].as_f64().unwrap());
     assert!(p50 > 0.0 && p99 >= p50, "{r}");
     assert!(srv.alive());
+    // The timeline: every answered request in one interval, the server's memory sampled at each.
+    let tl = r["timeline"].as_array().unwrap();
+    assert!(tl.len() >= 6, "{r}");
+    assert_eq!(tl.iter().map(|i| i["requests"].as_u64().unwrap()).sum::<u64>(), r["requests"].as_u64().unwrap(), "{r}");
+    assert!(tl.iter().take(6).all(|i| i["rss_bytes"].as_u64().is_some_and(|b| b > 10_000_000)), "{r}");
+    assert!(r["rss_growth_after_warmup"].as_f64().is_some(), "{r}");
+    for f in ["latency.png", "memory.png"] {
+        let img = image::open(tmp.join("serve-load").join(f)).unwrap();
+        assert!(img.width() > 300, "{f}");
+    }
 
     // The server counted the same requests.
     let m = vpr_server::client::blocking_request(srv.addr, "GET", "/metrics", &[], Vec::new()).unwrap().text();
