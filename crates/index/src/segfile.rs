@@ -110,7 +110,10 @@ impl SegFile {
             bail!("{}: segment kind {:?}, expected {:?}", path.display(), String::from_utf8_lossy(&header.kind), String::from_utf8_lossy(&kind));
         }
         ensure!(header.version == VERSION, "{}: segment format version {} is not supported (expected {VERSION})", path.display(), header.version);
-        let want = HEADER_LEN as u64 + header.payload_len;
+        // A damaged header may claim any length: checked, not wrapped (a fuzz finding).
+        let Some(want) = (HEADER_LEN as u64).checked_add(header.payload_len) else {
+            bail!("{}: the header claims a payload of {} bytes, more than any file holds", path.display(), header.payload_len);
+        };
         if map.len() as u64 != want {
             bail!("{}: truncated or padded segment file: {} bytes, header says {want}", path.display(), map.len());
         }
@@ -161,4 +164,18 @@ pub fn le_bytes_f32(v: &[f32]) -> Vec<u8> {
 
 pub fn le_bytes_u16(v: &[u16]) -> Vec<u8> {
     v.iter().flat_map(|x| x.to_le_bytes()).collect()
+}
+
+#[cfg(test)]
+mod tests {
+    /// The `index_store` fuzz target's finding: a header claiming a payload of ~2^64 bytes
+    /// overflowed the length check; now it is an error naming the file.
+    #[test]
+    fn fuzz_finding_a_huge_payload_length_is_an_error() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("seg-000001.items");
+        std::fs::write(&path, include_bytes!("../tests/fuzz-regressions/segment-payload-length-overflow.bin")).unwrap();
+        let err = format!("{:#}", super::SegFile::open(&path, *b"ITEM").err().unwrap());
+        assert!(err.contains("seg-000001.items") && err.contains("claims a payload"), "{err}");
+    }
 }

@@ -247,6 +247,13 @@ pub fn add_descriptors(
     if opts.local_features.is_some() {
         bail!("precomputed descriptors carry no local features, so an index of them cannot re-rank; index the images instead");
     }
+    // Checked before anything is created: a new index of the wrong model would be left behind.
+    if let Some(m) = model {
+        let (parsed, _) = artefact::read_model(m)?;
+        if parsed.header.output_dim != vectors.ncols() {
+            bail!("the descriptors have {} dimensions, but {} ({}) describes images with {}", vectors.ncols(), m.display(), parsed.header.pipeline, parsed.header.output_dim);
+        }
+    }
     let (mut writer, model, keep) = open_writer(dir, model, opts)?;
     if let Some(k) = keep {
         bail!("{}: this index keeps local features for {k}, which precomputed descriptors do not carry; add the images instead", dir.display());

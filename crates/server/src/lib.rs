@@ -35,6 +35,7 @@ mod upload;
 pub use api::{check_api_key, check_tile_url, Config, LocateService, Outcome};
 pub use app::{router, serve};
 pub use images::encode_id;
+pub use upload::parse_upload;
 pub use vpr_core::{Estimate, Match, Place};
 
 #[cfg(test)]

@@ -105,3 +105,16 @@ pub(crate) async fn from_multipart(bytes: Bytes, boundary: String, limit: usize)
     Ok((image, top))
 }
 
+
+/// The photo (and a `top` field) of a whole request body as the service reads it: its
+/// Content-Type says raw bytes or a multipart form, parsed as `/v1/locate` parses it. For the
+/// fuzz target of the upload path (the body is all at hand, so the parse never waits).
+pub fn parse_upload(headers: &HeaderMap, body: Bytes, limit: usize) -> Result<(Bytes, Option<String>), ApiError> {
+    use futures_util::FutureExt;
+    match classify(headers)? {
+        Upload::Raw => Ok((body, None)),
+        Upload::Multipart(boundary) => from_multipart(body, boundary, limit)
+            .now_or_never()
+            .unwrap_or_else(|| Err(ApiError::new(ErrorCode::Internal, "the multipart parser waited on a body that is all at hand"))),
+    }
+}

@@ -163,6 +163,7 @@ fn an_index_built_from_described_rows_answers_like_one_built_from_images() {
     train(&shared("sf-toy/database"), "effnet-lite0/s16/top500/pca40 | vlad(k=8) | none", &other);
     let o = vpr(&["index", "build", "--model", s(&other), "--descriptors", s(&npy), "--out", s(&d.path().join("x1"))]);
     assert!(!o.status.success() && text(&o).contains("640 dimensions") && text(&o).contains("320"), "{}", text(&o));
+    assert!(!d.path().join("x1").exists(), "nothing is created for rows that do not fit the model");
     std::fs::rename(npy.with_extension("txt"), d.path().join("moved.txt")).unwrap();
     let o = vpr(&["index", "build", "--model", s(&model), "--descriptors", s(&npy), "--out", s(&d.path().join("x2"))]);
     assert!(!o.status.success() && text(&o).contains("rows.txt"), "{}", text(&o));

@@ -22,6 +22,9 @@ pub fn import(dir: &Path) -> Result<Dataset> {
     if head.len() < 2 {
         return Err(DatasetError::parse(&path, 1, "expected a header with a query and a positives column"));
     }
+    if rows.is_empty() {
+        return Err(DatasetError::parse(&path, 1, "no rows after the header: no query has ground truth"));
+    }
     if let Some(r) = rows.iter().find(|r| r.fields.len() < 2) {
         return Err(DatasetError::parse(&path, r.line, "row lacks the positives column"));
     }
@@ -150,6 +153,16 @@ pub(crate) fn frame_positions(items: &mut [Item]) {
 mod tests {
     use super::*;
     use crate::import::tests::data;
+
+    /// The `dataset_import` fuzz target's finding: a gt.csv of a header and no rows indexed the
+    /// first row; now it is an error naming the file.
+    #[test]
+    fn fuzz_finding_a_header_without_rows_is_an_error() {
+        let dir = tempfile::tempdir().unwrap();
+        std::fs::write(dir.path().join("gt.csv"), include_bytes!("../../tests/fuzz-regressions/gt-csv-header-only.csv")).unwrap();
+        let err = import(dir.path()).err().unwrap().to_string();
+        assert!(err.contains("gt.csv") && err.contains("no rows"), "{err}");
+    }
 
     #[test]
     fn gardens_point_mini_identity() {
