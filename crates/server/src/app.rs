@@ -18,36 +18,75 @@ use crate::thumbs::ThumbCache;
 use crate::map::MapPoints;
 use crate::{images, locate, map, pages, Config, LocateService};
 
-pub(crate) struct App {
+/// What a reload replaces: the engine and the database it answers from, swapped as one so a
+/// request never mixes an old ordinal with a new list.
+pub(crate) struct Snapshot {
     pub(crate) svc: Arc<dyn LocateService>,
     pub(crate) items: Vec<Place>,
     pub(crate) by_id: HashMap<String, usize>,
+    pub(crate) map: MapPoints,
+}
+
+impl Snapshot {
+    fn new(svc: Arc<dyn LocateService>) -> Snapshot {
+        let items = svc.items();
+        let mut by_id = HashMap::with_capacity(items.len());
+        for (i, it) in items.iter().enumerate() {
+            // The first of duplicate ids wins, so an id always names one image.
+            by_id.entry(it.id.clone()).or_insert(i);
+        }
+        Snapshot { map: MapPoints::new(&items), svc, items, by_id }
+    }
+}
+
+pub(crate) struct App {
+    snap: std::sync::RwLock<Arc<Snapshot>>,
     pub(crate) cfg: Config,
     pub(crate) metrics: HttpMetrics,
     pub(crate) work: Arc<Semaphore>,
     pub(crate) thumb_work: Arc<Semaphore>,
     pub(crate) thumbs: ThumbCache,
-    pub(crate) map: MapPoints,
     /// The page's Content-Security-Policy (it names the tile server, when there is one).
     pub(crate) csp: HeaderValue,
 }
 
+impl App {
+    /// The engine and database a request works with, from start to end.
+    pub(crate) fn snap(&self) -> Arc<Snapshot> {
+        self.snap.read().unwrap_or_else(|e| e.into_inner()).clone()
+    }
+}
+
+/// Swaps a new engine (e.g. the index reopened after `vpr index add`) into a running service:
+/// requests already running finish with the old one, later ones use the new one; nothing is
+/// refused meanwhile.
+#[derive(Clone)]
+pub struct Reloader(Arc<App>);
+
+impl Reloader {
+    /// Builds the new database view (ids, map) and swaps it in; returns the new image count.
+    pub fn swap(&self, svc: Arc<dyn LocateService>) -> usize {
+        let snap = Arc::new(Snapshot::new(svc));
+        let n = snap.items.len();
+        *self.0.snap.write().unwrap_or_else(|e| e.into_inner()) = snap;
+        // Thumbnails are cached by ordinal: a rebuilt index may number its images differently.
+        self.0.thumbs.clear();
+        n
+    }
+}
+
 /// The service's router. `svc` is shared by every request.
 pub fn router(svc: Arc<dyn LocateService>, cfg: Config) -> Router {
-    let items = svc.items();
-    let mut by_id = HashMap::with_capacity(items.len());
-    for (i, it) in items.iter().enumerate() {
-        // The first of duplicate ids wins, so an id always names one image.
-        by_id.entry(it.id.clone()).or_insert(i);
-    }
+    router_with_reload(svc, cfg).0
+}
+
+/// The router and a [`Reloader`] that swaps another engine into it while it serves.
+pub fn router_with_reload(svc: Arc<dyn LocateService>, cfg: Config) -> (Router, Reloader) {
     let cfg = Config { workers: cfg.workers.max(1), ..cfg };
     let csp = page_csp(cfg.tile_url.as_deref());
     let app = Arc::new(App {
-        map: MapPoints::new(&items),
+        snap: std::sync::RwLock::new(Arc::new(Snapshot::new(svc))),
         csp,
-        svc,
-        items,
-        by_id,
         work: Arc::new(Semaphore::new(cfg.workers)),
         // Thumbnails decode full database images: bounded like locate work, but separately, so
         // a page of thumbnails never waits behind queries (nor starves them of more than 1 core).
@@ -56,7 +95,7 @@ pub fn router(svc: Arc<dyn LocateService>, cfg: Config) -> Router {
         cfg,
         metrics: HttpMetrics::default(),
     });
-    Router::new()
+    let router = Router::new()
         .route("/", get(pages::page))
         .route("/index.html", get(pages::page))
         .route("/healthz", get(pages::healthz))
@@ -71,7 +110,8 @@ pub fn router(svc: Arc<dyn LocateService>, cfg: Config) -> Router {
         .method_not_allowed_fallback(pages::method_not_allowed)
         .layer(middleware::from_fn_with_state(app.clone(), track))
         .layer(tower_http::catch_panic::CatchPanicLayer::custom(panic_response))
-        .with_state(app)
+        .with_state(app.clone());
+    (router, Reloader(app))
 }
 
 /// Serves `router` on `listener` until `shutdown` completes, then finishes in-flight requests.

@@ -8,7 +8,7 @@ use serde::Serialize;
 use std::sync::Arc;
 use vpr_core::Place;
 
-use crate::app::App;
+use crate::app::{App, Snapshot};
 use crate::error::{ApiError, ErrorCode};
 use crate::thumbs;
 
@@ -61,11 +61,12 @@ pub(crate) fn geo(it: &Place) -> Option<(f64, f64)> {
 }
 
 pub(crate) async fn items_list(State(app): State<Arc<App>>) -> Response {
-    let list: Vec<ItemOut> = app.items.iter().enumerate().map(|(i, it)| item_out(i, it)).collect();
+    let snap = app.snap();
+    let list: Vec<ItemOut> = snap.items.iter().enumerate().map(|(i, it)| item_out(i, it)).collect();
     let body = serde_json::json!({
         "count": list.len(),
-        "with_position": app.items.iter().filter(|it| geo(it).is_some()).count(),
-        "with_frame": app.items.iter().filter(|it| it.frame.is_some()).count(),
+        "with_position": snap.items.iter().filter(|it| geo(it).is_some()).count(),
+        "with_frame": snap.items.iter().filter(|it| it.frame.is_some()).count(),
         "max_upload_bytes": app.cfg.max_upload_bytes,
         "default_top": app.cfg.default_top,
         "max_top": app.cfg.max_top,
@@ -76,9 +77,9 @@ pub(crate) async fn items_list(State(app): State<Arc<App>>) -> Response {
 
 /// Resolves a URL id to an ordinal. Only ids from the index exist; anything else, including
 /// every path-like string ("../x", "/etc/passwd"), is simply unknown.
-fn lookup(app: &App, id: Result<UrlPath<String>, axum::extract::rejection::PathRejection>) -> Result<usize, ApiError> {
+fn lookup(snap: &Snapshot, id: Result<UrlPath<String>, axum::extract::rejection::PathRejection>) -> Result<usize, ApiError> {
     let UrlPath(id) = id.map_err(|e| ApiError::new(ErrorCode::BadRequest, format!("bad image id in the URL: {e}")))?;
-    app.by_id.get(&id).copied().ok_or_else(|| {
+    snap.by_id.get(&id).copied().ok_or_else(|| {
         let shown: String = id.chars().take(80).collect();
         ApiError::new(ErrorCode::NotFound, format!("unknown image id {shown:?}: ids are the database ids listed by /v1/items, not file paths"))
     })
@@ -100,12 +101,13 @@ pub(crate) async fn image_file(
     State(app): State<Arc<App>>,
     id: Result<UrlPath<String>, axum::extract::rejection::PathRejection>,
 ) -> Result<Response, ApiError> {
-    let i = lookup(&app, id)?;
-    let path = std::path::Path::new(&app.items[i].path);
+    let snap = app.snap();
+    let i = lookup(&snap, id)?;
+    let path = std::path::Path::new(&snap.items[i].path);
     let bytes = tokio::fs::read(path).await.map_err(|e| {
         // The server's own file is missing: not the client's fault, and its path stays private.
         tracing::warn!("cannot read database image {}: {e}", path.display());
-        ApiError::new(ErrorCode::Internal, format!("the image file of {:?} cannot be read", app.items[i].id))
+        ApiError::new(ErrorCode::Internal, format!("the image file of {:?} cannot be read", snap.items[i].id))
     })?;
     Ok((
         [(header::CONTENT_TYPE, image_content_type(&bytes)), (header::CACHE_CONTROL, "public, max-age=3600")],
@@ -131,7 +133,8 @@ pub(crate) async fn thumbnail(
     id: Result<UrlPath<String>, axum::extract::rejection::PathRejection>,
     RawQuery(q): RawQuery,
 ) -> Result<Response, ApiError> {
-    let i = lookup(&app, id)?;
+    let snap = app.snap();
+    let i = lookup(&snap, id)?;
     let mut side = app.cfg.thumb_side;
     for (k, v) in query_params(&q) {
         if k == "size" {
@@ -149,7 +152,7 @@ pub(crate) async fn thumbnail(
         None => {
             app.metrics.record_thumb(false);
             let permit = app.thumb_work.clone().acquire_owned().await.map_err(|_| ApiError::new(ErrorCode::Internal, "shutting down"))?;
-            let path = std::path::PathBuf::from(&app.items[i].path);
+            let path = std::path::PathBuf::from(&snap.items[i].path);
             let limits = app.cfg.image_limits;
             let job = tokio::task::spawn_blocking(move || {
                 let _permit = permit;
@@ -160,7 +163,7 @@ pub(crate) async fn thumbnail(
                 Ok(Err(e)) => return Err(ApiError::new(ErrorCode::Internal, format!("thumbnail job failed: {e}"))),
                 Ok(Ok(Err((path, e)))) => {
                     tracing::warn!("thumbnail of {}: {e}", path.display());
-                    return Err(ApiError::new(ErrorCode::Internal, format!("the image of {:?} cannot be read: {e}", app.items[i].id)));
+                    return Err(ApiError::new(ErrorCode::Internal, format!("the image of {:?} cannot be read: {e}", snap.items[i].id)));
                 }
                 Ok(Ok(Ok(j))) => Arc::new(j),
             };

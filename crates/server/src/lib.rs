@@ -33,7 +33,7 @@ pub mod thumbs;
 mod upload;
 
 pub use api::{check_api_key, check_tile_url, Config, LocateService, Outcome};
-pub use app::{router, serve};
+pub use app::{router, router_with_reload, serve, Reloader};
 pub use images::encode_id;
 pub use upload::parse_upload;
 pub use vpr_core::{Estimate, Match, Place};

@@ -138,6 +138,8 @@ pub(crate) async fn locate(State(app): State<Arc<App>>, headers: HeaderMap, RawQ
     app.metrics.record_queue_wait(queue_s);
 
     let job_app = app.clone();
+    // One engine for the whole request, even if a reload swaps another in meanwhile.
+    let job_snap = app.snap();
     let job_admitted = admitted.clone();
     let n_bytes = bytes.len();
     let job = tokio::task::spawn_blocking(move || {
@@ -162,7 +164,7 @@ pub(crate) async fn locate(State(app): State<Arc<App>>, headers: HeaderMap, RawQ
             .ok()
             .flatten()
             .and_then(|g| g.position().filter(|(la, lo)| la.is_finite() && lo.is_finite() && !(*la == 0.0 && *lo == 0.0)).map(|(la, lo)| (la, lo, g.heading_deg)));
-        let out = job_app.svc.locate(&img, top).map_err(|e| ApiError::new(ErrorCode::Internal, format!("locate failed: {e:#}")))?;
+        let out = job_snap.svc.locate(&img, top).map_err(|e| ApiError::new(ErrorCode::Internal, format!("locate failed: {e:#}")))?;
         Ok::<_, ApiError>((out, dims, decode_ms, gps))
     });
     let (out, (w, h), decode_ms, gps) = match tokio::time::timeout_at(deadline, job).await {

@@ -190,11 +190,12 @@ impl MapPoints {
 /// `GET /v1/map`: what the page needs before drawing: counts, the plane, the bounds, limits and
 /// the optional tile layer.
 pub(crate) async fn summary(State(app): State<Arc<App>>) -> Response {
-    let m = &app.map;
+    let snap = app.snap();
+    let m = &snap.map;
     let body = serde_json::json!({
-        "count": app.items.len(),
-        "with_position": app.items.iter().filter(|it| it.lat_lon().is_some()).count(),
-        "with_frame": app.items.iter().filter(|it| it.frame.is_some()).count(),
+        "count": snap.items.len(),
+        "with_position": snap.items.iter().filter(|it| it.lat_lon().is_some()).count(),
+        "with_frame": snap.items.iter().filter(|it| it.frame.is_some()).count(),
         "plane": m.plane,
         "bounds": m.bounds,
         "max_cells": MAX_CELLS,
@@ -223,7 +224,8 @@ pub(crate) async fn points(State(app): State<Arc<App>>, RawQuery(q): RawQuery) -
         }
     }
     let (Some(bbox), Some(cell)) = (bbox, cell) else { return Err(bad("/v1/map/points needs bbox=x0,y0,x1,y1 and cell=C (plane units, see /v1/map)".into())) };
-    let binned = app.map.bin(bbox, cell, &app.items, IDS_UP_TO).map_err(bad)?;
+    let snap = app.snap();
+    let binned = snap.map.bin(bbox, cell, &snap.items, IDS_UP_TO).map_err(bad)?;
     Ok(([(header::CACHE_CONTROL, "no-cache")], Json(binned)).into_response())
 }
 

@@ -40,20 +40,21 @@ pub(crate) async fn method_not_allowed() -> Response {
 }
 
 pub(crate) async fn healthz(State(app): State<Arc<App>>) -> Json<serde_json::Value> {
+    let snap = app.snap();
     Json(serde_json::json!({
         "status": "ok",
-        "items": app.items.len(),
+        "items": snap.items.len(),
         "workers": app.cfg.workers,
         "queue": app.cfg.queue,
         "running": app.metrics.running.load(Ordering::Relaxed),
         "admitted": app.metrics.admitted.load(Ordering::Relaxed),
         "requests": app.metrics.total_requests(),
-        "engine": app.svc.info(),
+        "engine": snap.svc.info(),
     }))
 }
 
 pub(crate) async fn metrics_text(State(app): State<Arc<App>>) -> Response {
-    let body = app.metrics.render(app.items.len(), app.cfg.workers, app.cfg.queue);
+    let body = app.metrics.render(app.snap().items.len(), app.cfg.workers, app.cfg.queue);
     ([(header::CONTENT_TYPE, "text/plain; version=0.0.4; charset=utf-8")], body).into_response()
 }
 

@@ -66,6 +66,11 @@ impl ThumbCache {
         g.map.insert((ordinal, side), jpeg);
     }
 
+    /// Forgets every thumbnail (the database was swapped).
+    pub fn clear(&self) {
+        *self.inner.lock().unwrap_or_else(|p| p.into_inner()) = CacheInner::default();
+    }
+
     /// Bytes held now (for tests and metrics).
     pub fn bytes(&self) -> usize {
         self.inner.lock().unwrap_or_else(|p| p.into_inner()).bytes

@@ -210,17 +210,23 @@ fn serve(home: &Path, a: RunArgs) -> Result<()> {
     let rerank = a.rank.rerank_mode()?;
     let opts = LocatorOptions { workers: a.workers, threads, nprobe: a.rank.nprobe, limits, rerank, ..Default::default() };
     let t = std::time::Instant::now();
-    let locator = Locator::open(home, &index, opts).with_context(|| format!("{}: cannot open the index", index.display()))?;
-    let info = serde_json::json!({
-        "index": index.display().to_string(),
-        "pipeline": locator.model().header.pipeline.to_string(),
-        "rerank": locator.rerank().map(|r| r.to_string()),
-        "images": locator.items().len(),
-        "workers": a.workers,
-        "threads_per_worker": threads,
-    });
-    let n = locator.items().len();
-    let svc: Arc<dyn LocateService> = Arc::new(LocatorService { locator, info });
+    let open = {
+        let (home, index, workers) = (home.to_path_buf(), index.clone(), a.workers);
+        move || -> Result<Arc<dyn LocateService>> {
+            let locator = Locator::open(&home, &index, opts.clone()).with_context(|| format!("{}: cannot open the index", index.display()))?;
+            let info = serde_json::json!({
+                "index": index.display().to_string(),
+                "pipeline": locator.model().header.pipeline.to_string(),
+                "rerank": locator.rerank().map(|r| r.to_string()),
+                "images": locator.items().len(),
+                "workers": workers,
+                "threads_per_worker": threads,
+            });
+            Ok(Arc::new(LocatorService { locator, info }))
+        }
+    };
+    let svc = open()?;
+    let n = svc.items().len();
     let cfg = vpr_server::Config {
         max_upload_bytes: a.max_upload_mb << 20,
         image_limits: limits,
@@ -232,7 +238,7 @@ fn serve(home: &Path, a: RunArgs) -> Result<()> {
         api_key: api_key.clone(),
         ..Default::default()
     };
-    let router = vpr_server::router(svc, cfg);
+    let (router, reloader) = vpr_server::router_with_reload(svc, cfg);
     // Two async threads are plenty for HTTP; the CPU work runs on the blocking pool, bounded by
     // the workers semaphore (plus two thumbnail jobs).
     let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
@@ -245,10 +251,38 @@ fn serve(home: &Path, a: RunArgs) -> Result<()> {
         // Tests and scripts read this line to learn the port (with --addr 127.0.0.1:0).
         let keyed = if api_key.is_some() { "; API key required" } else { "" };
         tracing::info!("vpr serve: listening on http://{local} ({n} images, index opened in {:.1} s{keyed})", t.elapsed().as_secs_f64());
+        reload_on_sighup(reloader, n, Arc::new(open));
         vpr_server::serve(listener, router, shutdown_signal()).await.context("server failed")?;
         tracing::info!("vpr serve: stopped");
         Ok::<_, anyhow::Error>(())
     })
+}
+
+/// SIGHUP reopens the index (e.g. after `vpr index add`) and swaps it in while the service keeps
+/// answering; if it cannot be opened, the service says why and keeps the index it has.
+fn reload_on_sighup(reloader: vpr_server::Reloader, mut n: usize, open: Arc<dyn Fn() -> Result<Arc<dyn LocateService>> + Send + Sync>) {
+    #[cfg(unix)]
+    tokio::spawn(async move {
+        let Ok(mut hup) = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::hangup()) else {
+            tracing::warn!("vpr serve: cannot listen for SIGHUP; reloading needs a restart");
+            return;
+        };
+        while hup.recv().await.is_some() {
+            let t = std::time::Instant::now();
+            let open = open.clone();
+            match tokio::task::spawn_blocking(move || open()).await {
+                Ok(Ok(svc)) => {
+                    let now = reloader.swap(svc);
+                    tracing::info!("vpr serve: reloaded the index: {now} images (was {n}) in {:.1} s", t.elapsed().as_secs_f64());
+                    n = now;
+                }
+                Ok(Err(e)) => tracing::warn!("vpr serve: reload failed, still serving the index as it was ({n} images): {e:#}"),
+                Err(e) => tracing::warn!("vpr serve: reload failed ({e}), still serving the index as it was"),
+            }
+        }
+    });
+    #[cfg(not(unix))]
+    let _ = (reloader, n, open);
 }
 
 /// Ctrl-C or SIGTERM: stop accepting, finish what is in flight.

@@ -451,3 +451,62 @@ fn an_api_key_guards_every_route_but_the_page_and_health() {
     let o = common::vpr().args(["serve", "--index"]).arg(index).args(["--addr", "0.0.0.0:0", "--allow-remote"]).env("VPR_API_KEY", "short").output().unwrap();
     assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("at least 16 characters"), "{}", String::from_utf8_lossy(&o.stderr));
 }
+
+/// SIGHUP reloads a grown index without downtime: `vpr index add` commits 10 more images to the
+/// index the service is answering from; after the signal the service lists and serves them, and
+/// a client that kept asking all along never got an error.
+#[test]
+fn sighup_reloads_a_grown_index_while_serving() {
+    let dir = tempfile::tempdir().unwrap();
+    let copy = dir.path().join("index");
+    std::fs::create_dir_all(&copy).unwrap();
+    for e in std::fs::read_dir(common::server::index()).unwrap() {
+        let p = e.unwrap().path();
+        if p.is_file() && p.file_name().unwrap() != "writer.lock" {
+            std::fs::copy(&p, copy.join(p.file_name().unwrap())).unwrap();
+        }
+    }
+    let srv = Server::start_with(&copy, &[]);
+    let addr = srv.addr;
+    let items = || get(addr, "/healthz").json().unwrap()["items"].as_u64().unwrap();
+    assert_eq!(items(), 18);
+    // A client that keeps asking for the map and the item list during everything below.
+    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let asker = {
+        let stop = stop.clone();
+        std::thread::spawn(move || {
+            let (mut n, mut failures) = (0, Vec::new());
+            while !stop.load(std::sync::atomic::Ordering::Relaxed) {
+                for path in ["/v1/map", "/v1/items", "/v1/map/points?bbox=-50,-50,50,50&cell=1"] {
+                    let a = get(addr, path);
+                    if a.status != 200 {
+                        failures.push(format!("{path}: {} {}", a.status, a.text()));
+                    }
+                    n += 1;
+                }
+            }
+            (n, failures)
+        })
+    };
+    let o = common::vpr().args(["index", "add", "--index"]).arg(&copy).arg("--images").arg(shared("gardens-point-mini/ref")).output().unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert_eq!(items(), 18, "the service answers from what it opened until told to reload");
+    srv.signal("HUP");
+    let t = Instant::now();
+    while items() != 28 {
+        assert!(t.elapsed() < Duration::from_secs(60), "not reloaded: {}", srv.log.lock().unwrap());
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    std::thread::sleep(Duration::from_millis(300));
+    stop.store(true, std::sync::atomic::Ordering::Relaxed);
+    let (asked, failures) = asker.join().unwrap();
+    assert!(failures.is_empty() && asked > 10, "{asked} requests, failures: {failures:?}");
+    assert!(srv.log.lock().unwrap().contains("reloaded the index: 28 images (was 18)"), "{}", srv.log.lock().unwrap());
+    // The new images are served, and a query still finds the Tokyo place.
+    let list = get(addr, "/v1/items").json().unwrap();
+    let new_id = list["items"].as_array().unwrap().iter().map(|i| i["id"].as_str().unwrap().to_string()).find(|id| id == "0.jpg").unwrap();
+    let thumb = get(addr, &format!("/v1/images/{}/thumbnail", vpr_server::encode_id(&new_id)));
+    assert_eq!(thumb.status, 200, "{new_id}: {}", thumb.text());
+    let m = post(addr, "/v1/locate?top=3", "image/jpeg", common::server::tokyo_query_jpeg(640)).json().unwrap();
+    assert_eq!(m["matches"][0]["id"], TOKYO_DB_ID, "{m}");
+}

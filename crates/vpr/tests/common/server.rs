@@ -128,8 +128,13 @@ impl Server {
 
     /// Sends SIGTERM (what `kill`, systemd and Kubernetes send to stop a service).
     pub fn terminate(&self) {
-        let ok = Command::new("kill").args(["-TERM", &self.child.id().to_string()]).status().expect("run kill").success();
-        assert!(ok, "kill -TERM failed");
+        self.signal("TERM");
+    }
+
+    /// Sends a signal by name (`TERM`, `HUP`).
+    pub fn signal(&self, name: &str) {
+        let ok = Command::new("kill").arg(format!("-{name}")).arg(self.child.id().to_string()).status().expect("run kill").success();
+        assert!(ok, "kill -{name} failed");
     }
 
     /// Waits up to `timeout` for the process to exit; its status, or None if it still runs.
