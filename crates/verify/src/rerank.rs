@@ -251,8 +251,10 @@ pub enum RerankScore {
 }
 
 impl RerankScore {
+    /// The weight of verified geometry in the default rule (flat for 4..12 on street imagery).
+    pub const DEFAULT_WEIGHT: f32 = 6.0;
     /// The default rule (see the module notes).
-    pub const DEFAULT: RerankScore = RerankScore::Standardized { min_inliers: 15, weight: 6.0, saturation: 100 };
+    pub const DEFAULT: RerankScore = RerankScore::Standardized { min_inliers: 15, weight: Self::DEFAULT_WEIGHT, saturation: 100 };
 }
 
 /// Candidates whose global scores set the unit of [`RerankScore::Standardized`].

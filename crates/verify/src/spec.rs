@@ -48,8 +48,8 @@ pub enum ScoreRule {
     Lexicographic,
 }
 
-/// The default weight of `z=`.
-const DEFAULT_Z: f32 = 6.0;
+/// The default weight of `z=`: the default rule's.
+const DEFAULT_Z: f32 = RerankScore::DEFAULT_WEIGHT;
 
 impl RerankSpec {
     /// The layer the features come from (keypoints for XFeat, s16 for EfficientNets).
