@@ -142,6 +142,14 @@ fn an_index_built_from_described_rows_answers_like_one_built_from_images() {
     // Resumable like a build from images: a second run adds nothing.
     let o = vpr(&["index", "build", "--model", s(&model), "--descriptors", s(&npy), "--out", s(&from_rows)]);
     assert!(o.status.success() && text(&o).contains("(0 added"), "{}", text(&o));
+    // `index add` takes described rows too (a share described elsewhere): the tokyo image's row.
+    let tokyo = d.path().join("tokyo.npy");
+    let o = vpr(&["describe", "--model", s(&model), "--out", s(&tokyo), s(&shared("tokyo-pair/database"))]);
+    assert!(o.status.success(), "{}", text(&o));
+    let o = vpr(&["index", "add", "--index", s(&from_rows), "--descriptors", s(&tokyo)]);
+    assert!(o.status.success() && text(&o).contains(&format!("{} images (1 added", names.len() + 1)), "{}", text(&o));
+    let o = vpr(&["index", "add", "--index", s(&from_images), "--images", s(&shared("tokyo-pair/database"))]);
+    assert!(o.status.success(), "{}", text(&o));
     let query = |idx: &Path| -> Vec<(String, f64)> {
         let json = idx.with_extension("json");
         let o = vpr(&["query", "--index", s(idx), s(&shared("tokyo-pair/query/tokyo_query.jpg")), s(&shared("sf-toy/database")), "--top", "5", "--json", s(&json)]);
