@@ -36,6 +36,8 @@ pub use api::{check_api_key, check_tile_url, Config, LocateService, Outcome};
 pub use app::{router, router_with_reload, serve, Reloader};
 pub use images::encode_id;
 pub use upload::parse_upload;
+/// The HTTP types of [`parse_upload`]'s signature.
+pub use axum::http;
 pub use vpr_core::{Estimate, Match, Place};
 
 #[cfg(test)]
