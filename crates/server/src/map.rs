@@ -83,9 +83,11 @@ pub struct Binned {
     pub total: usize,
     /// Cells holding two or more points, flat: x, y (their mean position), count, ...
     pub clusters: Vec<f32>,
-    /// Cells holding one point, flat: x, y, ordinal, ...; every point in the box when it holds
-    /// at most `ids_up_to` of them (then `clusters` is empty).
+    /// Cells holding one point, flat: x, y, ...; every point in the box when it holds at most
+    /// `ids_up_to` of them (then `clusters` is empty).
     pub points: Vec<f32>,
+    /// The database ordinal of each of `points` (integers, exact at any database size).
+    pub ordinals: Vec<u32>,
     /// The ids of `points`, in order, when the box holds at most `ids_up_to` points.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub ids: Option<Vec<String>>,
@@ -167,7 +169,8 @@ impl MapPoints {
             let inside = self.pts[lo..hi].iter().filter(|p| (p.1 as f64) >= y0 && (p.1 as f64) < y1);
             let mut ids = Vec::with_capacity(total);
             for &(x, y, o) in inside {
-                out.points.extend([r(x as f64), r(y as f64), o as f32]);
+                out.points.extend([r(x as f64), r(y as f64)]);
+                out.ordinals.push(o);
                 ids.push(items[o as usize].id.clone());
             }
             out.ids = Some(ids);
@@ -176,7 +179,10 @@ impl MapPoints {
         for c in 0..nx * ny {
             match count[c] {
                 0 => {}
-                1 => out.points.extend([r(sum[c][0]), r(sum[c][1]), first[c] as f32]),
+                1 => {
+                    out.points.extend([r(sum[c][0]), r(sum[c][1])]);
+                    out.ordinals.push(first[c]);
+                }
                 n => {
                     let k = n as f64;
                     out.clusters.extend([r(sum[c][0] / k), r(sum[c][1] / k), n as f32]);
@@ -257,11 +263,12 @@ mod tests {
         for cell in [1.0, 5.0, 25.0, 100.0, 1000.0] {
             let r = m.bin(whole, cell, &items, 0).unwrap();
             let in_clusters: f32 = r.clusters.chunks(3).map(|c| c[2]).sum();
-            assert_eq!(in_clusters as usize + r.points.len() / 3, 1000, "cell {cell}");
+            assert_eq!(in_clusters as usize + r.points.len() / 2, 1000, "cell {cell}");
+            assert_eq!(r.ordinals.len() * 2, r.points.len());
             assert_eq!(r.total, 1000);
             // 10 m spacing: cells under 10 m hold one point each; 1 km holds all in one or a few.
             if cell < 10.0 {
-                assert!(r.clusters.is_empty() && r.points.len() == 3000 && r.ids.is_none());
+                assert!(r.clusters.is_empty() && r.points.len() == 2000 && r.ids.is_none());
             }
             if cell >= 1000.0 {
                 assert!(r.clusters.len() / 3 <= 4 && r.points.is_empty());
@@ -269,7 +276,10 @@ mod tests {
         }
         // Few points in the box: all of them, unbinned, with their ids, even at a coarse cell.
         let r = m.bin([b[0] - 1.0, b[1] - 1.0, b[0] + 15.0, b[1] + 15.0], 1000.0, &items, IDS_UP_TO).unwrap();
-        assert!(r.clusters.is_empty() && r.points.len() == 12);
+        assert!(r.clusters.is_empty() && r.points.len() == 8);
+        let mut ords = r.ordinals.clone();
+        ords.sort();
+        assert_eq!(ords, [0, 1, 25, 26]);
         let mut ids = r.ids.unwrap();
         ids.sort();
         assert_eq!(ids, ["p0", "p1", "p25", "p26"]);
@@ -297,7 +307,7 @@ mod tests {
         assert_eq!(m.plane, Some(Plane::Frame));
         assert_eq!(m.bounds, Some([0.0, 0.0, 12.0, 0.0]));
         let r = m.bin([-1.0, -1.0, 13.0, 1.0], 2.0, &items, 0).unwrap();
-        assert_eq!(r.points.len() / 3, 5);
+        assert_eq!(r.points.len() / 2, 5);
         assert_eq!(MapPoints::new(&[Place::new("a", "b")]).plane, None);
     }
 }

@@ -142,7 +142,8 @@ fn locate_returns_the_place_and_its_evidence() {
     assert!(summary["tiles"].is_null());
     let cells = get(addr, "/v1/map/points?bbox=-10,-10,10,10&cell=1").json().unwrap();
     assert_eq!(cells["ids"], serde_json::json!([TOKYO_DB_ID]), "{cells}");
-    assert_eq!(cells["points"].as_array().unwrap().len(), 3);
+    assert_eq!(cells["points"].as_array().unwrap().len(), 2);
+    assert_eq!(cells["ordinals"].as_array().unwrap().len(), 1);
     assert_eq!(page.header("x-frame-options"), Some("DENY"));
     assert_eq!(page.header("x-content-type-options"), Some("nosniff"));
     let id_page = page.header("x-request-id").unwrap_or("").to_string();

@@ -459,7 +459,8 @@ fn the_map_holds_a_city_of_259040_images() {
     let q = format!("/v1/map/points?bbox={},{},{},{}&cell=50", b[0] - 1.0, b[1] - 1.0, b[2] + 1.0, b[3] + 1.0);
     let binned = vpr_server::client::blocking_request(srv.addr, "GET", &q, &[], Vec::new()).unwrap().json().unwrap();
     let counted: f64 = binned["clusters"].as_array().unwrap().chunks(3).map(|c| c[2].as_f64().unwrap()).sum::<f64>()
-        + binned["points"].as_array().unwrap().len() as f64 / 3.0;
+        + binned["points"].as_array().unwrap().len() as f64 / 2.0;
+    assert_eq!(binned["ordinals"].as_array().unwrap().len() * 2, binned["points"].as_array().unwrap().len());
     assert_eq!(counted, 259_040.0, "each entry in exactly one cell");
     let page = vpr_server::client::blocking_request(srv.addr, "GET", "/", &[], Vec::new()).unwrap();
     let csp = page.header("content-security-policy").unwrap_or_default();
