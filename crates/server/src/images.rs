@@ -60,19 +60,36 @@ pub(crate) fn geo(it: &Place) -> Option<(f64, f64)> {
     it.lat_lon()
 }
 
-pub(crate) async fn items_list(State(app): State<Arc<App>>) -> Response {
+/// `GET /v1/items[?offset=N&limit=M]`: the database, whole or a page of it (a city's 259,040
+/// images are ~60 MB of JSON at once; pages of a few thousand are not). `next_offset` says where
+/// the next page starts (null after the last).
+pub(crate) async fn items_list(State(app): State<Arc<App>>, RawQuery(q): RawQuery) -> Result<Response, ApiError> {
     let snap = app.snap();
-    let list: Vec<ItemOut> = snap.items.iter().enumerate().map(|(i, it)| item_out(i, it)).collect();
+    let n = snap.items.len();
+    let (mut offset, mut limit) = (0usize, n);
+    for (k, v) in query_params(&q) {
+        let num = || v.parse::<usize>().map_err(|_| ApiError::new(ErrorCode::BadRequest, format!("{k} must be a whole number, not {v:?}")));
+        match k.as_str() {
+            "offset" => offset = num()?,
+            "limit" => limit = num()?,
+            _ => return Err(ApiError::new(ErrorCode::BadRequest, format!("unknown parameter {k:?}: /v1/items takes offset and limit"))),
+        }
+    }
+    let end = offset.saturating_add(limit).min(n);
+    let start = offset.min(end);
+    let list: Vec<ItemOut> = (start..end).map(|i| item_out(i, &snap.items[i])).collect();
     let body = serde_json::json!({
-        "count": list.len(),
+        "count": n,
         "with_position": snap.items.iter().filter(|it| geo(it).is_some()).count(),
         "with_frame": snap.items.iter().filter(|it| it.frame.is_some()).count(),
         "max_upload_bytes": app.cfg.max_upload_bytes,
         "default_top": app.cfg.default_top,
         "max_top": app.cfg.max_top,
+        "offset": start,
+        "next_offset": (end < n).then_some(end),
         "items": list,
     });
-    ([(header::CACHE_CONTROL, "no-cache")], Json(body)).into_response()
+    Ok(([(header::CACHE_CONTROL, "no-cache")], Json(body)).into_response())
 }
 
 /// Resolves a URL id to an ordinal. Only ids from the index exist; anything else, including

@@ -74,6 +74,19 @@ fn locate_returns_the_place_and_its_evidence() {
     let items = get(addr, "/v1/items").json().unwrap();
     assert_eq!(items["count"], 18);
     assert_eq!(items["with_position"], 1);
+    assert!(items["next_offset"].is_null() && items["items"].as_array().unwrap().len() == 18);
+    // Pages of 5 walk the same list: every item once, in order.
+    let (mut paged, mut at) = (Vec::new(), Some(0u64));
+    while let Some(o) = at {
+        let page = get(addr, &format!("/v1/items?offset={o}&limit=5")).json().unwrap();
+        assert!(page["items"].as_array().unwrap().len() <= 5);
+        paged.extend(page["items"].as_array().unwrap().iter().cloned());
+        at = page["next_offset"].as_u64();
+    }
+    assert_eq!(&paged, items["items"].as_array().unwrap());
+    assert_eq!(get(addr, "/v1/items?offset=99").json().unwrap()["items"].as_array().unwrap().len(), 0);
+    let bad = get(addr, "/v1/items?limit=-1");
+    assert_eq!((bad.status, error_code(&bad).as_str()), (400, "bad_request"));
 
     // The real phone photo, as the browser would send it.
     let photo = std::fs::read(shared("tokyo-pair/query/tokyo_query.jpg")).unwrap();
