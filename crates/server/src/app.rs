@@ -25,6 +25,9 @@ pub(crate) struct Snapshot {
     pub(crate) items: Vec<Place>,
     pub(crate) by_id: HashMap<String, usize>,
     pub(crate) map: MapPoints,
+    /// Images with a latitude/longitude, and with a frame number (counted once, not per request).
+    pub(crate) with_position: usize,
+    pub(crate) with_frame: usize,
 }
 
 impl Snapshot {
@@ -35,7 +38,9 @@ impl Snapshot {
             // The first of duplicate ids wins, so an id always names one image.
             by_id.entry(it.id.clone()).or_insert(i);
         }
-        Snapshot { map: MapPoints::new(&items), svc, items, by_id }
+        let with_position = items.iter().filter(|it| it.lat_lon().is_some()).count();
+        let with_frame = items.iter().filter(|it| it.frame.is_some()).count();
+        Snapshot { map: MapPoints::new(&items), svc, items, by_id, with_position, with_frame }
     }
 }
 

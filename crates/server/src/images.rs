@@ -80,8 +80,8 @@ pub(crate) async fn items_list(State(app): State<Arc<App>>, RawQuery(q): RawQuer
     let list: Vec<ItemOut> = (start..end).map(|i| item_out(i, &snap.items[i])).collect();
     let body = serde_json::json!({
         "count": n,
-        "with_position": snap.items.iter().filter(|it| geo(it).is_some()).count(),
-        "with_frame": snap.items.iter().filter(|it| it.frame.is_some()).count(),
+        "with_position": snap.with_position,
+        "with_frame": snap.with_frame,
         "max_upload_bytes": app.cfg.max_upload_bytes,
         "default_top": app.cfg.default_top,
         "max_top": app.cfg.max_top,

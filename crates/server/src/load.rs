@@ -102,8 +102,8 @@ pub async fn run(cfg: LoadConfig) -> Result<LoadReport> {
     for _ in 0..cfg.clients.max(1) {
         let (cfg, sent, path) = (cfg.clone(), sent.clone(), path.clone());
         tasks.push(tokio::spawn(async move {
-            let mut lat = Vec::new();
-            // (seconds from the start at the answer, ms, status) of every request, for the timeline.
+            // (seconds from the start at the answer, ms, status) of every request: the latencies
+            // and the timeline come from it.
             let mut log: Vec<(f64, f64, u16)> = Vec::new();
             let mut statuses: BTreeMap<u16, u64> = BTreeMap::new();
             let mut errors: Vec<String> = Vec::new();
@@ -133,9 +133,7 @@ pub async fn run(cfg: LoadConfig) -> Result<LoadReport> {
                 match r {
                     Ok(a) => {
                         *statuses.entry(a.status).or_default() += 1;
-                        if a.status == 200 {
-                            lat.push(ms);
-                        } else {
+                        if a.status != 200 {
                             errors.push(format!("HTTP {}: {}", a.status, a.text()));
                         }
                     }
@@ -146,16 +144,14 @@ pub async fn run(cfg: LoadConfig) -> Result<LoadReport> {
                     }
                 }
             }
-            (lat, statuses, errors, log)
+            (statuses, errors, log)
         }));
     }
-    let mut lat = Vec::new();
     let mut statuses: BTreeMap<u16, u64> = BTreeMap::new();
     let mut errors = Vec::new();
     let mut log = Vec::new();
     for t in tasks {
-        let (l, s, e, g) = t.await?;
-        lat.extend(l);
+        let (s, e, g) = t.await?;
         log.extend(g);
         for (k, v) in s {
             *statuses.entry(k).or_default() += v;
@@ -163,6 +159,7 @@ pub async fn run(cfg: LoadConfig) -> Result<LoadReport> {
         errors.extend(e);
     }
     let seconds = started.elapsed().as_secs_f64();
+    let mut lat: Vec<f64> = log.iter().filter(|r| r.2 == 200).map(|r| r.1).collect();
     lat.sort_by(f64::total_cmp);
     let samples = match sampler {
         Some(h) => h.await?,
@@ -198,16 +195,24 @@ pub async fn run(cfg: LoadConfig) -> Result<LoadReport> {
 
 /// The requests of each interval (by when they were answered) and the RSS sample at its end.
 fn timeline(log: &[(f64, f64, u16)], every: f64, samples: &[(f64, Option<u64>)]) -> Vec<Interval> {
-    let n = samples.len().max(log.iter().map(|r| (r.0 / every) as usize + 1).max().unwrap_or(0));
-    (0..n)
-        .map(|k| {
-            let (lo, hi) = (k as f64 * every, (k + 1) as f64 * every);
-            let here: Vec<&(f64, f64, u16)> = log.iter().filter(|r| r.0 >= lo && r.0 < hi).collect();
-            let mut ms: Vec<f64> = here.iter().filter(|r| r.2 == 200).map(|r| r.1).collect();
+    let slot = |t: f64| (t / every) as usize;
+    let n = samples.len().max(log.iter().map(|r| slot(r.0) + 1).max().unwrap_or(0));
+    // One pass: (requests, latencies of the 200s) per interval.
+    let mut per: Vec<(u64, Vec<f64>)> = vec![(0, Vec::new()); n];
+    for &(t, ms, status) in log {
+        let b = &mut per[slot(t)];
+        b.0 += 1;
+        if status == 200 {
+            b.1.push(ms);
+        }
+    }
+    per.into_iter()
+        .enumerate()
+        .map(|(k, (requests, mut ms))| {
             ms.sort_by(f64::total_cmp);
             Interval {
-                t_s: hi,
-                requests: here.len() as u64,
+                t_s: (k + 1) as f64 * every,
+                requests,
                 ok: ms.len() as u64,
                 p50_ms: percentile(&ms, 50.0),
                 p99_ms: percentile(&ms, 99.0),

@@ -200,8 +200,8 @@ pub(crate) async fn summary(State(app): State<Arc<App>>) -> Response {
     let m = &snap.map;
     let body = serde_json::json!({
         "count": snap.items.len(),
-        "with_position": snap.items.iter().filter(|it| it.lat_lon().is_some()).count(),
-        "with_frame": snap.items.iter().filter(|it| it.frame.is_some()).count(),
+        "with_position": snap.with_position,
+        "with_frame": snap.with_frame,
         "plane": m.plane,
         "bounds": m.bounds,
         "max_cells": MAX_CELLS,

@@ -177,23 +177,16 @@ fn model_index_and_upload_parsers_survive_mutated_real_files() {
     let mut form = b"--XyZ\r\nContent-Disposition: form-data; name=\"top\"\r\n\r\n5\r\n--XyZ\r\nContent-Disposition: form-data; name=\"image\"; filename=\"q1.jpg\"\r\nContent-Type: image/jpeg\r\n\r\n".to_vec();
     form.extend_from_slice(&photo[..photo.len().min(4000)]);
     form.extend_from_slice(b"\r\n--XyZ--\r\n");
-    let mut headers = axum_like_headers();
+    let mut form_headers = vpr_server::http::HeaderMap::new();
+    form_headers.insert(vpr_server::http::header::CONTENT_TYPE, vpr_server::http::HeaderValue::from_static("multipart/form-data; boundary=XyZ"));
     campaign("upload", &[form], 3000, |b| {
-        let _ = vpr_server::parse_upload(&headers, b.to_vec().into(), 1 << 20);
+        let _ = vpr_server::parse_upload(&form_headers, b.to_vec().into(), 1 << 20);
     });
-    headers.clear();
     campaign("upload_content_type", &[b"multipart/form-data; boundary=XyZ".to_vec(), b"image/jpeg; charset=x".to_vec()], 3000, |ct| {
-        let mut h = axum_like_headers();
-        h.clear();
+        let mut h = vpr_server::http::HeaderMap::new();
         if let Ok(v) = vpr_server::http::HeaderValue::from_bytes(ct) {
             h.insert(vpr_server::http::header::CONTENT_TYPE, v);
         }
         let _ = vpr_server::parse_upload(&h, b"--XyZ--\r\n".to_vec().into(), 1 << 20);
     });
-}
-
-fn axum_like_headers() -> vpr_server::http::HeaderMap {
-    let mut h = vpr_server::http::HeaderMap::new();
-    h.insert(vpr_server::http::header::CONTENT_TYPE, vpr_server::http::HeaderValue::from_static("multipart/form-data; boundary=XyZ"));
-    h
 }

@@ -171,8 +171,8 @@ impl Browser {
         self.call("DOM.setFileInputFiles", json!({ "nodeId": input["nodeId"], "files": files }));
     }
 
-    /// A page of `addr` in a fresh target of the given size.
-    fn open(&mut self, addr: std::net::SocketAddr, width: u32, height: u32) {
+    /// Navigates a fresh target of the given size to the page of `addr`.
+    fn navigate(&mut self, addr: std::net::SocketAddr, width: u32, height: u32) {
         let target = self.call("Target.createTarget", json!({ "url": "about:blank" }));
         let attached = self.call("Target.attachToTarget", json!({ "targetId": target["targetId"], "flatten": true }));
         self.session = attached["sessionId"].as_str().map(String::from);
@@ -180,6 +180,11 @@ impl Browser {
         self.call("Page.enable", json!({}));
         self.call("Runtime.enable", json!({}));
         self.call("Page.navigate", json!({ "url": format!("http://{addr}/") }));
+    }
+
+    /// [`Browser::navigate`], then waits until the page has the database and its map drawn.
+    fn open(&mut self, addr: std::net::SocketAddr, width: u32, height: u32) {
+        self.navigate(addr, width, height);
         self.wait_for("!!(window.vprState && window.vprState.ready && window.vprState.map.settled)", "document.readyState", Duration::from_secs(60));
     }
 }
@@ -546,12 +551,7 @@ fn the_page_asks_for_the_api_key_once() {
     let key = "page-test-key-0123456789abc";
     let srv = common::server::Server::start_with(common::server::index(), &["--api-key", key]);
     let mut b = Browser::launch(&bin);
-    let target = b.call("Target.createTarget", json!({ "url": "about:blank" }));
-    let attached = b.call("Target.attachToTarget", json!({ "targetId": target["targetId"], "flatten": true }));
-    b.session = attached["sessionId"].as_str().map(String::from);
-    b.call("Page.enable", json!({}));
-    b.call("Runtime.enable", json!({}));
-    b.call("Page.navigate", json!({ "url": format!("http://{}/", srv.addr) }));
+    b.navigate(srv.addr, 1280, 1100);
     b.wait_for("!!(window.vprState && window.vprState.locked)", "document.readyState", Duration::from_secs(30));
     assert_eq!(b.eval("document.getElementById('key-form').hidden"), false, "the key is asked for");
     assert!(b.eval("document.getElementById('dbinfo').textContent").as_str().unwrap().contains("no API key given"));
